@@ -1,0 +1,42 @@
+"""NeuSG as a task: Gaussians fitted by standard 3DGS, then SDF + Gaussians optimised jointly."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pipeline.base import StageTask
+from pipeline.tasks import SceneStage, TrainGaussians
+from stages.common import ProgressFn
+
+# Ablation rows (label, method, cycle, extra overrides): the paper's guidance ablation and SurfaceSplat + NeuSG.
+NEUSG_ROWS: list[tuple[str, str, int, str]] = [
+    ("NeuSG: L_pt only", "neusg", 1, "neusg.scale_weight=0 neusg.align_weight=0"),
+    ("NeuSG: L_pt + L_scale", "neusg", 1, "neusg.align_weight=0"),
+    ("NeuSG: L_pt + L_scale + L_align", "neusg", 1, ""),
+    ("SurfaceSplat + NeuSG constraints", "surfacesplat", 1, "cycle.neusg_constraints=true"),
+]
+
+
+class NeuSG(SceneStage):
+    """Joint SDF + Gaussian optimisation with point, scale and normal-alignment losses -> mesh.ply, gaussians.ply."""
+
+    sections = ("neusg", "coarse_sdf", "mesh")
+    gpu = True
+
+    def upstream(self) -> dict[str, StageTask]:
+        # Standard 3DGS on the training views from COLMAP points: NeuSG does not use SurfaceSplat's mesh.
+        return {**super().upstream(), "gaussians": self.variant(TrainGaussians, "sample_points.init=colmap")}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.neusg.run import run_neusg
+
+        return run_neusg(
+            self.scene_dir,
+            self.inp("gaussians") / "gaussians.ply",
+            self.typed("neusg"),
+            self.typed("coarse_sdf"),
+            self.typed("mesh"),
+            out_dir,
+            progress,
+            device=self.device,
+        )

@@ -1,0 +1,225 @@
+"""The stage tasks of SurfaceSplat: each wires one ``stages`` function into the cached Luigi graph.
+
+Cycle k of SurfaceSplat: mesh(k) -> SamplePoints(k) -> TrainGaussians(k) -> RenderNovelViews(k) -> FineSDF(k), where
+mesh(1) is the cleaned coarse-SDF mesh and mesh(k+1) is FineSDF(k)'s mesh; FineSDF(k) starts from FineSDF(k-1)
+(or CoarseSDF for k = 1). Stage imports are local to ``compute`` so that scheduling never imports torch-heavy code.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import luigi
+
+from pipeline.base import StageTask
+from stages.common import ProgressFn
+
+
+class PrepareScene(StageTask):
+    """Load, validate and normalise the source scene into the canonical prepared layout (scene.json, images/...)."""
+
+    version = "1"
+
+    @property
+    def sections(self) -> tuple[str, ...]:  # type: ignore[override]
+        return ("scene", "demo") if self.is_builtin_scene else ("scene",)
+
+    def extra_signature(self) -> dict[str, Any]:
+        from stages.scene.prepare import fingerprint_source
+
+        return {"source": fingerprint_source(self._source, self.typed("scene"), self.typed("demo"))}
+
+    @property
+    def _source(self) -> str:
+        return self.scene if self.is_builtin_scene else str(Path(self.scene).resolve())
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.scene.prepare import run_prepare_scene
+
+        return run_prepare_scene(self._source, self.typed("scene"), self.typed("demo"), out_dir, progress)
+
+
+class SceneStage(StageTask):
+    """A stage that reads the prepared scene."""
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {"scene": self.clone(PrepareScene)}
+
+    @property
+    def scene_dir(self) -> Path:
+        return self.inp("scene")
+
+
+class SparsePoints(SceneStage):
+    """pycolmap SIFT + exhaustive matching + triangulation with the known cameras -> points3D.ply."""
+
+    sections = ("sparse",)
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.sparse import run_sparse_points
+
+        return run_sparse_points(self.scene_dir, self.typed("sparse"), out_dir, progress)
+
+
+class CoarseSDF(SceneStage):
+    """Coarse voxel SDF (Voxurf-style NeuS rendering) on the training views -> sdf.h5."""
+
+    sections = ("coarse_sdf",)
+    gpu = True
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.sdf.coarse import run_coarse_sdf
+
+        return run_coarse_sdf(self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device)
+
+
+class ExtractMesh(StageTask):
+    """Marching cubes of the coarse SDF + cleaning (largest connected component) -> mesh.ply."""
+
+    sections = ("mesh",)
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {"sdf": self.clone(CoarseSDF)}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.sdf.mesh import run_extract_mesh
+
+        return run_extract_mesh(self.inp("sdf") / "sdf.h5", self.typed("mesh"), out_dir, progress)
+
+
+class CycleStage(SceneStage):
+    """A stage of SurfaceSplat cycle ``cycle`` (1-based)."""
+
+    cycle = luigi.IntParameter(default=1, description="SurfaceSplat cycle index, 1-based")
+
+    def mesh_task(self) -> StageTask:
+        """The mesh this cycle starts from: cleaned coarse mesh (cycle 1) or the previous cycle's fine mesh."""
+        return self.clone(ExtractMesh) if self.cycle == 1 else self.clone(FineSDF, cycle=self.cycle - 1)
+
+
+class SamplePoints(CycleStage):
+    """Mesh depth samples in every training view (+ sparse background points) -> init_points.ply."""
+
+    sections = ("sample_points",)
+
+    def upstream(self) -> dict[str, StageTask]:
+        up = super().upstream()
+        init = str((self.cfg.get("sample_points") or {}).get("init", "mesh+colmap"))
+        if "mesh" in init:
+            up["mesh"] = self.mesh_task()
+        if "colmap" in init:
+            up["sparse"] = self.clone(SparsePoints)
+        return up
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.gaussians.sample import run_sample_points
+
+        up = self.upstream()
+        mesh = self.inp("mesh") / "mesh.ply" if "mesh" in up else None
+        sparse = self.inp("sparse") / "points3D.ply" if "sparse" in up else None
+        return run_sample_points(mesh, self.scene_dir, sparse, self.typed("sample_points"), out_dir, progress)
+
+
+class TrainGaussians(CycleStage):
+    """3DGS optimisation from the sampled points -> gaussians.ply (standard layout), renders."""
+
+    sections = ("gaussians",)
+    gpu = True
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {**super().upstream(), "points": self.clone(SamplePoints)}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.gaussians.train import run_train_gaussians
+
+        points = self.inp("points") / "init_points.ply"
+        return run_train_gaussians(
+            self.scene_dir, points, self.typed("gaussians"), out_dir, progress, device=self.device
+        )
+
+
+class ExpandPoses(SceneStage):
+    """New camera poses between the training cameras (spline) or around them (perturbation) -> cameras.json."""
+
+    sections = ("expand_poses",)
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.poses import run_expand_poses
+
+        return run_expand_poses(self.scene_dir, self.typed("expand_poses"), out_dir, progress)
+
+
+class RenderNovelViews(CycleStage):
+    """3DGS renders at the expanded poses, written as a prepared scene of 'extra' views."""
+
+    sections = ("novel_views",)
+    gpu = True
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {**super().upstream(), "gaussians": self.clone(TrainGaussians), "poses": self.clone(ExpandPoses)}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.gaussians.novel import run_render_novel_views
+
+        return run_render_novel_views(
+            self.inp("gaussians") / "gaussians.ply",
+            self.inp("poses") / "cameras.json",
+            self.scene_dir,
+            self.typed("novel_views"),
+            out_dir,
+            progress,
+            device=self.device,
+        )
+
+
+class FineSDF(CycleStage):
+    """Fine SDF from the coarse (or previous fine) SDF, on the original views plus the 3DGS novel views."""
+
+    sections = ("fine_sdf", "mesh")
+    gpu = True
+    novel_views = luigi.BoolParameter(default=True, description="train on the 3DGS novel views too (off = SDF-only)")
+
+    def upstream(self) -> dict[str, StageTask]:
+        up = super().upstream()
+        up["init"] = self.clone(CoarseSDF) if self.cycle == 1 else self.clone(FineSDF, cycle=self.cycle - 1)
+        if self.novel_views:
+            up["novel"] = self.clone(RenderNovelViews)
+        return up
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.sdf.fine import run_fine_sdf
+
+        extra = [self.inp("novel")] if self.novel_views else []
+        return run_fine_sdf(
+            self.scene_dir,
+            self.inp("init") / "sdf.h5",
+            self.typed("fine_sdf"),
+            self.typed("mesh"),
+            out_dir,
+            extra_scene_dirs=extra,
+            progress=progress,
+            device=self.device,
+        )
+
+
+class GaussianMesh(CycleStage):
+    """TSDF fusion of 3DGS-rendered depth (open3d) -> mesh.ply: the GOF-like mesh of the 3DGS-only baseline."""
+
+    sections = ("tsdf", "mesh")
+    gpu = True
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {**super().upstream(), "gaussians": self.clone(TrainGaussians)}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.tsdf import run_tsdf_mesh
+
+        return run_tsdf_mesh(
+            self.inp("gaussians") / "gaussians.ply",
+            self.scene_dir,
+            self.typed("tsdf"),
+            self.typed("mesh"),
+            out_dir,
+            progress,
+            device=self.device,
+        )

@@ -1,0 +1,247 @@
+"""Top-level workflows: evaluation of each method, SurfaceSplat's N cycles, the baselines and the ablation table."""
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+from typing import Any, Optional
+
+import luigi
+
+from pipeline.base import StageTask
+from pipeline.tasks import (
+    CoarseSDF,
+    FineSDF,
+    GaussianMesh,
+    PrepareScene,
+    SceneStage,
+    TrainGaussians,
+)
+from stages.common import ProgressFn
+
+# method name -> (stage producing mesh.ply or None, stage producing renders/test/ or None)
+METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg")
+
+
+class Evaluate(SceneStage):
+    """Metrics of one method's mesh (vs ground truth) and held-out renders (vs the test views) -> metrics.json."""
+
+    sections = ("evaluate",)
+    method = luigi.ChoiceParameter(choices=METHODS, default="surfacesplat", description="which method's outputs")
+    cycle = luigi.IntParameter(default=1, description="SurfaceSplat cycle whose outputs are evaluated")
+
+    def sources(self) -> tuple[Optional[StageTask], Optional[StageTask]]:
+        """(mesh stage, renders stage) of the method."""
+        if self.method == "surfacesplat":
+            return self.clone(FineSDF), self.clone(TrainGaussians)
+        if self.method == "sdf_only":
+            sdf = self.clone(FineSDF, novel_views=False)
+            return sdf, sdf
+        if self.method == "gaussians_only":
+            return self.clone(GaussianMesh), self.clone(TrainGaussians)
+        if self.method == "gaussians":  # 3DGS renders only (initialisation ablation)
+            return None, self.clone(TrainGaussians)
+        if self.method == "coarse_sdf":
+            from pipeline.tasks import ExtractMesh
+
+            return self.clone(ExtractMesh), self.clone(CoarseSDF)
+        from pipeline.neusg import NeuSG
+
+        task = self.clone(NeuSG)
+        return task, task
+
+    def upstream(self) -> dict[str, StageTask]:
+        up = super().upstream()
+        mesh, renders = self.sources()
+        if mesh is not None:
+            up["mesh"] = mesh
+        if renders is not None:
+            up["renders"] = renders
+        return up
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.evaluate.run import run_evaluate
+
+        up = self.upstream()
+        mesh = self.inp("mesh") / "mesh.ply" if "mesh" in up else None
+        renders = self.inp("renders") / "renders" / "test" if "renders" in up else None
+        return run_evaluate(self.scene_dir, self.typed("evaluate"), out_dir, mesh=mesh, renders_dir=renders,
+                            progress=progress)
+
+    def metrics(self) -> dict[str, Any]:
+        return json.loads((self.folder.root / "metrics.json").read_text())
+
+
+class _Published(StageTask):
+    """A workflow whose final outputs are also copied to ``<workdir>/<scene>/result/``."""
+
+    def published_files(self) -> dict[str, Path]:
+        """destination name -> file or folder inside a completed upstream/own folder."""
+        return {}
+
+    @property
+    def result_dir(self) -> Path:
+        return self.scene_root / "result"
+
+    def complete(self) -> bool:
+        if not super().complete():
+            return False
+        stamp = self.result_dir / "SOURCE"
+        return stamp.exists() and stamp.read_text().strip() == str(self.folder.root)
+
+    def run(self) -> None:
+        if not self.folder.is_complete():
+            super().run()
+        self.publish()
+
+    def publish(self) -> None:
+        tmp = self.result_dir.with_name("result.partial")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for name, src in self.published_files().items():
+            if src.is_dir():
+                shutil.copytree(src, tmp / name)
+            elif src.exists():
+                shutil.copy2(src, tmp / name)
+        (tmp / "SOURCE").write_text(str(self.folder.root))
+        shutil.rmtree(self.result_dir, ignore_errors=True)
+        tmp.rename(self.result_dir)
+
+
+class SurfaceSplatCycle(_Published):
+    """SurfaceSplat end to end: N cycles of coarse SDF -> mesh -> 3DGS -> novel views -> fine SDF, metrics, report."""
+
+    cycles = luigi.OptionalIntParameter(default=None, description="number of cycles (default: cycle.cycles)")
+    sections = ("cycle",)
+
+    @property
+    def n_cycles(self) -> int:
+        return int(self.cycles if self.cycles is not None else self.typed("cycle").cycles)
+
+    def upstream(self) -> dict[str, StageTask]:
+        up: dict[str, StageTask] = {"scene": self.clone(PrepareScene)}
+        for k in range(1, self.n_cycles + 1):
+            up[f"eval_{k}"] = self.clone(Evaluate, method="surfacesplat", cycle=k)
+            up[f"fine_{k}"] = self.clone(FineSDF, cycle=k)
+            up[f"gaussians_{k}"] = self.clone(TrainGaussians, cycle=k)
+        up["coarse"] = self.clone(CoarseSDF)
+        return up
+
+    def section_values(self) -> dict[str, Any]:
+        return {"cycles": self.n_cycles}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.report import ReportEntry, run_report
+
+        entries = [
+            ReportEntry(
+                label=f"SurfaceSplat cycle {k}",
+                metrics=self.inp(f"eval_{k}") / "metrics.json",
+                mesh=self.inp(f"fine_{k}") / "mesh.ply",
+                renders=self.inp(f"gaussians_{k}") / "renders" / "test",
+                logs={
+                    "fine SDF": self.inp(f"fine_{k}") / "log.csv",
+                    "3DGS": self.inp(f"gaussians_{k}") / "log.csv",
+                },
+            )
+            for k in range(1, self.n_cycles + 1)
+        ]
+        entries[0].logs["coarse SDF"] = self.inp("coarse") / "log.csv"
+        return run_report(self.scene_dir_path, entries, out_dir / "report", progress=progress)
+
+    @property
+    def scene_dir_path(self) -> Path:
+        return self.inp("scene")
+
+    def published_files(self) -> dict[str, Path]:
+        last = self.n_cycles
+        return {
+            "mesh.ply": self.inp(f"fine_{last}") / "mesh.ply",
+            "gaussians.ply": self.inp(f"gaussians_{last}") / "gaussians.ply",
+            "renders": self.inp(f"gaussians_{last}") / "renders" / "test",
+            "metrics.json": self.inp(f"eval_{last}") / "metrics.json",
+            "report": self.folder.root / "report",
+        }
+
+
+class SDFOnly(StageTask):
+    """Baseline: coarse + fine SDF on the original views only (Voxurf-like), evaluated."""
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {"eval": self.clone(Evaluate, method="sdf_only")}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        return json.loads((self.inp("eval") / "metrics.json").read_text()).get("summary", {})
+
+
+class GaussiansOnly(StageTask):
+    """Baseline: 3DGS from COLMAP points only, mesh by TSDF fusion of rendered depth (GOF-like), evaluated."""
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {"eval": self.variant(Evaluate, "sample_points.init=colmap", method="gaussians_only")}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        return json.loads((self.inp("eval") / "metrics.json").read_text()).get("summary", {})
+
+
+# label, method, cycle, extra overrides
+ABLATION_ROWS: list[tuple[str, str, int, str]] = [
+    ("SDF only (Voxurf-like)", "sdf_only", 1, ""),
+    ("3DGS only (GOF-like, COLMAP init)", "gaussians_only", 1, "sample_points.init=colmap"),
+    ("SurfaceSplat, 1 cycle", "surfacesplat", 1, ""),
+    ("SurfaceSplat, 2 cycles", "surfacesplat", 2, ""),
+    ("3DGS init: COLMAP only", "gaussians", 1, "sample_points.init=colmap"),
+    ("3DGS init: mesh, no cleaning", "gaussians", 1, "mesh.clean=false"),
+    ("3DGS init: mesh + cleaning", "gaussians", 1, ""),
+]
+
+
+class Ablation(StageTask):
+    """SurfaceSplat 1 and 2 cycles, both baselines and the initialisation ablation in one table (md + csv)."""
+
+    def rows(self) -> list[tuple[str, str, int, str]]:
+        rows = list(ABLATION_ROWS)
+        if self.has_normal_priors():
+            rows.append(("3DGS init: mesh + cleaning + normal loss", "gaussians", 1, "coarse_sdf.normal_weight=0.05"))
+        from pipeline.neusg import NEUSG_ROWS
+
+        return rows + NEUSG_ROWS
+
+    def has_normal_priors(self) -> bool:
+        scene = self.clone(PrepareScene)
+        if not scene.complete():
+            return False
+        data = json.loads((scene.folder.root / "scene.json").read_text())
+        return any(v.get("normal") for v in data["views"] if v.get("split") == "train")
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {
+            f"row{i}": self.variant(Evaluate, extra, method=method, cycle=cycle)
+            for i, (_, method, cycle, extra) in enumerate(self.rows())
+        }
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        keys = ["chamfer", "f1", "precision", "recall", "normal_consistency", "psnr", "psnr_f", "ssim"]
+        table = []
+        for i, (label, method, cycle, extra) in enumerate(self.rows()):
+            summary = json.loads((self.inp(f"row{i}") / "metrics.json").read_text()).get("summary", {})
+            table.append({"method": label, **{k: summary.get(k) for k in keys}})
+        with open(out_dir / "ablation.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=["method", *keys])
+            writer.writeheader()
+            writer.writerows(table)
+        (out_dir / "ablation.md").write_text(markdown_table(table, ["method", *keys]))
+        (out_dir / "ablation.json").write_text(json.dumps(table, indent=1))
+        return {"rows": len(table)}
+
+
+def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    def fmt(v: Any) -> str:
+        if v is None:
+            return "–"
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,84 @@
+"""Small utilities shared by every stage: progress reporting, devices, input errors."""
+from __future__ import annotations
+
+from dataclasses import asdict, fields, is_dataclass
+from typing import Any, Callable, Iterable, Iterator, Optional, TypeVar
+
+import torch
+from tqdm.auto import tqdm
+
+T = TypeVar("T")
+
+# A stage reports progress as (fraction done in [0, 1], short status message).
+ProgressFn = Callable[[float, str], None]
+
+
+def no_progress(fraction: float, message: str) -> None:
+    """Progress callback that ignores everything (default for library use)."""
+
+
+class InputError(ValueError):
+    """Bad input: the message names the offending file and what is wrong with it."""
+
+    def __init__(self, path: Any, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+def track(
+    iterable: Iterable[T],
+    total: int,
+    desc: str,
+    progress: Optional[ProgressFn] = None,
+    every: int = 1,
+    postfix: Optional[Callable[[], str]] = None,
+) -> Iterator[T]:
+    """Iterate with a tqdm bar and feed the same fraction to ``progress`` every ``every`` steps.
+
+    Args:
+        iterable: what to iterate over.
+        total: number of items (for the fraction).
+        desc: bar description, also the status message prefix.
+        progress: stage progress callback (Luigi's percentage / status message).
+        every: callback period in items.
+        postfix: optional function returning a short string (e.g. current loss) for the message.
+    """
+    bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=1.0)
+    for i, item in enumerate(bar):
+        yield item
+        if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
+            msg = f"{desc} {i + 1}/{total}"
+            if postfix is not None:
+                extra = postfix()
+                msg += f" {extra}"
+                bar.set_postfix_str(extra, refresh=False)
+            progress((i + 1) / max(total, 1), msg)
+    bar.close()
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """``auto`` picks CUDA when available, else CPU; anything else is passed to ``torch.device``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def config_from_dict(cls: type[T], values: dict[str, Any]) -> T:
+    """Build a (flat) dataclass config from a dict; unknown keys raise ``KeyError``."""
+    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = set(values) - names
+    if unknown:
+        raise KeyError(f"unknown keys for {cls.__name__}: {sorted(unknown)}")
+    kwargs = {}
+    for f in fields(cls):  # type: ignore[arg-type]
+        if f.name in values:
+            v = values[f.name]
+            kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+    return cls(**kwargs)
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain-JSON dict of a dataclass config (tuples become lists)."""
+    assert is_dataclass(cfg)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}

@@ -1,0 +1,55 @@
+"""Config loading: merging, overrides, unknown keys, and default.yaml in sync with the stage dataclasses."""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.config import CONFIG_DIR, DEFAULT_CONFIG, SECTIONS, ConfigError, load_config, parse_overrides, section
+
+
+def test_override_and_files_merge() -> None:
+    cfg = load_config("configs/demo.yaml", "scene.train_views=[1,2,3] scene.downscale=2")
+    assert cfg["scene"]["train_views"] == [1, 2, 3] and cfg["scene"]["downscale"] == 2
+    assert parse_overrides("a.b=1 c='x y'") == [("a.b", 1), ("c", "x y")]
+
+
+def test_unknown_key_names_closest() -> None:
+    with pytest.raises(ConfigError, match="did you mean 'scene.n_train'"):
+        load_config("", "scene.n_trian=3")
+
+
+def test_unknown_key_in_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("scene:\n  downscal: 2\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml.*scene.downscale"):
+        load_config(str(bad))
+
+
+def test_missing_config_file() -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        load_config("nope.yaml")
+
+
+@pytest.mark.parametrize("name", sorted(SECTIONS))
+def test_default_yaml_matches_dataclass(name: str) -> None:
+    defaults = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    assert name in defaults, f"section {name} missing from default.yaml"
+    module = SECTIONS[name].split(":")[0]
+    assert importlib.util.find_spec(module) is not None, f"{module} missing"
+    obj = section(defaults, name)
+    fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    assert set(fields) == set(defaults[name] or {}), f"{name}: yaml keys differ from dataclass fields"
+    for key, value in (defaults[name] or {}).items():
+        want = tuple(value) if isinstance(value, list) else value
+        assert fields[key] == want, f"{name}.{key}: yaml default {value!r} != dataclass default {fields[key]!r}"
+
+
+@pytest.mark.parametrize("preset", sorted(p.name for p in CONFIG_DIR.glob("*.yaml")))
+def test_every_preset_loads(preset: str) -> None:
+    cfg = load_config(preset)
+    for name in SECTIONS:
+        section(cfg, name)
