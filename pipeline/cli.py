@@ -106,8 +106,7 @@ def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
         env.update(scheduler_host=args.scheduler_host, scheduler_port=args.scheduler_port)
     else:
         env["local_scheduler"] = True
-    result = luigi.build(tasks, detailed_summary=True, **env)
-    print(result.summary_text)
+    result = luigi.build(tasks, detailed_summary=True, **env)  # Luigi logs its execution summary itself
     return 1 if result.status in FAILED else 0
 
 

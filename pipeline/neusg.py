@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import StageTask
-from pipeline.tasks import SceneStage, TrainGaussians
+from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians
 from stages.common import ProgressFn
 
 # Ablation rows (label, method, cycle, extra overrides): the paper's guidance ablation and SurfaceSplat + NeuSG.
@@ -20,23 +20,29 @@ NEUSG_ROWS: list[tuple[str, str, int, str]] = [
 class NeuSG(SceneStage):
     """Joint SDF + Gaussian optimisation with point, scale and normal-alignment losses -> mesh.ply, gaussians.ply."""
 
-    sections = ("neusg", "coarse_sdf", "mesh")
+    sections = ("neusg", "fine_sdf", "mesh")
     gpu = True
 
     def upstream(self) -> dict[str, StageTask]:
-        # Standard 3DGS on the training views from COLMAP points: NeuSG does not use SurfaceSplat's mesh.
-        return {**super().upstream(), "gaussians": self.variant(TrainGaussians, "sample_points.init=colmap")}
+        # Standard 3DGS from COLMAP points (NeuSG does not use SurfaceSplat's mesh); the SDF starts from the coarse
+        # stage and gets the fine stage's budget, exactly as the SDF-only baseline.
+        return {
+            **super().upstream(),
+            "init": self.clone(CoarseSDF),
+            "gaussians": self.variant(TrainGaussians, "sample_points.init=colmap"),
+        }
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        from stages.neusg.run import run_neusg
+        from stages.neusg.run import run_joint_sdf
 
-        return run_neusg(
+        return run_joint_sdf(
             self.scene_dir,
+            self.inp("init") / "sdf.h5",
             self.inp("gaussians") / "gaussians.ply",
             self.typed("neusg"),
-            self.typed("coarse_sdf"),
+            self.typed("fine_sdf"),
             self.typed("mesh"),
             out_dir,
-            progress,
+            progress=progress,
             device=self.device,
         )

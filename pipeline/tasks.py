@@ -173,23 +173,51 @@ class RenderNovelViews(CycleStage):
 
 
 class FineSDF(CycleStage):
-    """Fine SDF from the coarse (or previous fine) SDF, on the original views plus the 3DGS novel views."""
+    """Fine SDF from the coarse (or previous fine) SDF, on the original views plus the 3DGS novel views.
 
-    sections = ("fine_sdf", "mesh")
+    With ``cycle.neusg_constraints`` the fine SDF is optimised jointly with the cycle's Gaussians under NeuSG's
+    point / scale / alignment losses (the "stronger mutual constraints" of SurfaceSplat's future work).
+    """
+
     gpu = True
     novel_views = luigi.BoolParameter(default=True, description="train on the 3DGS novel views too (off = SDF-only)")
+
+    @property
+    def joint(self) -> bool:
+        return self.novel_views and bool((self.cfg.get("cycle") or {}).get("neusg_constraints", False))
+
+    @property
+    def sections(self) -> tuple[str, ...]:  # type: ignore[override]
+        return ("fine_sdf", "mesh", "neusg") if self.joint else ("fine_sdf", "mesh")
 
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
         up["init"] = self.clone(CoarseSDF) if self.cycle == 1 else self.clone(FineSDF, cycle=self.cycle - 1)
         if self.novel_views:
             up["novel"] = self.clone(RenderNovelViews)
+        if self.joint:
+            up["gaussians"] = self.clone(TrainGaussians)
         return up
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        extra = [self.inp("novel")] if self.novel_views else []
+        if self.joint:
+            from stages.neusg.run import run_joint_sdf
+
+            return run_joint_sdf(
+                self.scene_dir,
+                self.inp("init") / "sdf.h5",
+                self.inp("gaussians") / "gaussians.ply",
+                self.typed("neusg"),
+                self.typed("fine_sdf"),
+                self.typed("mesh"),
+                out_dir,
+                extra_scene_dirs=extra,
+                progress=progress,
+                device=self.device,
+            )
         from stages.sdf.fine import run_fine_sdf
 
-        extra = [self.inp("novel")] if self.novel_views else []
         return run_fine_sdf(
             self.scene_dir,
             self.inp("init") / "sdf.h5",

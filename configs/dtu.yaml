@@ -1,0 +1,8 @@
+# DTU (NeuS layout: cameras_sphere.npz, images/, mask/). Sparse-view protocol of RegNeRF / pixelNeRF:
+# training views in the order 25, 22, 28, 40, 44, 48, 0, 8, 13 (first 3 for 3 views, first 5 for 5 views).
+scene:
+  format: dtu
+  train_views: [25, 22, 28, 40, 44]
+  test_views: [1, 2, 9, 10, 11, 12, 14, 15, 23, 24, 26, 27, 29, 30, 31, 32, 33, 34, 35, 41, 42, 43, 45, 46, 47]
+  downscale: 4
+  background: black

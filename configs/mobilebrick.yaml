@@ -1,0 +1,5 @@
+# MobileBrick (10 training views, metric scale in metres): the paper's main benchmark.
+# Point it at a scene exported in the NeRF/Blender or COLMAP layout with masks.
+scene:
+  n_train: 10
+  background: white

@@ -1,0 +1,35 @@
+"""Configuration of PrepareScene (``scene:``) and of the built-in demo generator (``demo:``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+SceneFormat = Literal["auto", "dtu", "blender", "ingp", "colmap"]
+Background = Literal["white", "black", "none"]
+
+
+@dataclass
+class SceneConfig:
+    """How a source scene is loaded, split, downscaled and normalised (section ``scene:``)."""
+
+    format: SceneFormat = "auto"  # source layout; auto detects it from the folder's files
+    train_views: Optional[tuple[int, ...]] = None  # view indices for training (e.g. DTU 3-view (25, 22, 28)); None = by n_train / all
+    n_train: Optional[int] = None  # number of training views chosen evenly when train_views is None; None = all non-test views
+    test_views: Optional[tuple[int, ...]] = None  # held-out view indices; None = the format's test split / views not used for training
+    n_test: Optional[int] = None  # cap on the number of held-out views (evenly spaced); None = all
+    downscale: int = 1  # integer image downscale factor (K is scaled with it)
+    background: Background = "white"  # composite images over this colour where a mask / alpha exists; none keeps them
+    bbox_padding: float = 0.05  # relative padding of the object bounding box (per axis, of its extent)
+
+
+@dataclass
+class DemoSceneConfig:
+    """The built-in synthetic ``demo`` scene: a textured mug rendered from two rings of cameras (section ``demo:``)."""
+
+    resolution: int = 128  # image width = height in pixels
+    n_train: int = 10  # training views on a ring around the object
+    n_test: int = 20  # held-out views on a second ring, offset in azimuth and elevation
+    focal: float = 1.4  # focal length relative to the image width
+    radius: float = 2.5  # camera distance from the object centre
+    elevation: float = 25.0  # mean camera elevation in degrees (training ring; the test ring sits 10 degrees higher)
+    seed: int = 0  # texture palette / camera jitter seed (the scene is deterministic for a given seed)

@@ -1,0 +1,1 @@
+"""Source-format parsers. Each module has ``detect(folder) -> bool`` and ``load(folder) -> SourceScene``."""

@@ -1,0 +1,90 @@
+"""instant-ngp layout::
+
+    transforms.json   fl_x, fl_y, cx, cy, w, h (or camera_angle_x/_y), optional k1 k2 [k3] p1 p2 (OpenCV radial +
+                      tangential distortion: images are undistorted with OpenCV), optional "aabb" [[min], [max]] object
+                      bounds in world coordinates, or instant-ngp's "scale" / "offset" (the object lies in the unit
+                      cube [0, 1]^3 after p * scale + offset); frames[{file_path, transform_matrix (OpenGL c2w),
+                      optional per-frame intrinsics overriding the top level}]
+    images            wherever file_path points (RGBA: alpha = mask), optional masks/<stem>.png
+    normal[s]/<stem>.*   optional normal priors
+    gt_mesh.ply       optional ground-truth mesh (world coordinates)
+
+Fisheye cameras are rejected. Principal point and pixel centres follow instant-ngp (pixel centres at +0.5).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from stages.common import InputError
+from stages.scene.formats.nerf_json import frame_c2w, frame_image, read_json
+from stages.scene.source import (
+    SourceScene, SourceView, check_camera, find_mask, find_normal, image_size, load_gt_mesh, pinhole_K,
+)
+
+CAMERA_FILE = "transforms.json"
+DIST_KEYS = ("k1", "k2", "p1", "p2", "k3")  # OpenCV order
+
+
+def detect(folder: Path) -> bool:
+    return (folder / CAMERA_FILE).is_file()
+
+
+def intrinsics(meta: dict[str, Any], w: int, h: int, where: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """K [3, 3] and OpenCV distortion (or None) from merged top-level / frame keys."""
+    if meta.get("is_fisheye") or "FISHEYE" in str(meta.get("camera_model", "")).upper():
+        raise InputError(where, "fisheye cameras are not supported; undistort the images first")
+    if "fl_x" in meta:
+        fx = float(meta["fl_x"])
+        fy = float(meta.get("fl_y", fx))
+    elif "camera_angle_x" in meta:
+        fx = 0.5 * w / math.tan(0.5 * float(meta["camera_angle_x"]))
+        fy = 0.5 * h / math.tan(0.5 * float(meta["camera_angle_y"])) if "camera_angle_y" in meta else fx
+    else:
+        raise InputError(where, "no focal length (fl_x or camera_angle_x)")
+    K = pinhole_K(fx, fy, float(meta.get("cx", 0.5 * w)), float(meta.get("cy", 0.5 * h)))
+    dist = np.array([float(meta.get(k, 0.0)) for k in DIST_KEYS])
+    return K, (dist if np.any(dist != 0) else None)
+
+
+def object_bounds(data: dict[str, Any], where: Path) -> Optional[np.ndarray]:
+    """[2, 3] world bounds from "aabb", else from instant-ngp's scale / offset, else None."""
+    if "aabb" in data:
+        b = np.asarray(data["aabb"], np.float64)
+        if b.shape != (2, 3) or not np.isfinite(b).all() or np.any(b[1] <= b[0]):
+            raise InputError(where, f"'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {data['aabb']}")
+        return b
+    if "scale" in data or "offset" in data:
+        scale = float(data.get("scale", 0.33))
+        offset = np.broadcast_to(np.asarray(data.get("offset", 0.5), np.float64), (3,))
+        return np.stack([(0.0 - offset) / scale, (1.0 - offset) / scale])
+    return None
+
+
+def load(folder: Path) -> SourceScene:
+    path = folder / CAMERA_FILE
+    data = read_json(path)
+    top = {k: v for k, v in data.items() if k != "frames"}
+    views = []
+    for frame in data["frames"]:
+        img = frame_image(folder, frame, path)
+        meta = {**top, **frame}
+        w, h = image_size(img)
+        if ("w" in meta and int(meta["w"]) != w) or ("h" in meta and int(meta["h"]) != h):
+            raise InputError(img, f"image is {w}x{h} but {CAMERA_FILE} says {meta.get('w')}x{meta.get('h')}")
+        K, dist = intrinsics(meta, w, h, path)
+        view = SourceView(
+            name=img.stem, K=K, c2w=frame_c2w(frame, path), width=w, height=h, image=img,
+            mask=find_mask(folder, img), normal=find_normal(folder, Path(img.name)), dist=dist, camera_file=path,
+        )
+        views.append(check_camera(view))
+    names = [v.name for v in views]
+    if len(set(names)) != len(names):
+        raise InputError(path, "image stems must be unique")
+    return SourceScene(
+        name=folder.name, format="ingp", root=str(folder), views=views, bounds=object_bounds(data, path),
+        gt_mesh=load_gt_mesh(folder),
+    )

@@ -1,0 +1,51 @@
+"""Shared parsing of NeRF-style ``transforms*.json`` files (Blender and instant-ngp)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stages.common import InputError
+from stages.scene.source import GL_TO_CV
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """Parse a transforms file, insisting on a ``frames`` list."""
+    try:
+        data = json.loads(path.read_text())
+    except Exception as e:
+        raise InputError(path, f"unreadable JSON ({type(e).__name__}: {e})") from e
+    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
+        raise InputError(path, "expected an object with a 'frames' list")
+    return data
+
+
+def frame_image(root: Path, frame: dict[str, Any], where: Path) -> Path:
+    """Image file of a frame; NeRF files often omit the extension (``./train/r_0``)."""
+    if "file_path" not in frame:
+        raise InputError(where, "frame without 'file_path'")
+    path = (root / frame["file_path"]).resolve()
+    if path.is_file():
+        return path
+    for ext in IMAGE_EXTS:
+        cand = path.with_name(path.name + ext)
+        if cand.is_file():
+            return cand
+    raise InputError(path, f"missing image file (listed in {where.name})")
+
+
+def frame_c2w(frame: dict[str, Any], where: Path) -> np.ndarray:
+    """[4, 4] OpenCV camera-to-world from a frame's OpenGL ``transform_matrix``."""
+    try:
+        m = np.asarray(frame["transform_matrix"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(where, f"frame {frame.get('file_path')}: missing or malformed transform_matrix") from e
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0, 0, 0, 1]])
+    if m.shape != (4, 4):
+        raise InputError(where, f"frame {frame.get('file_path')}: transform_matrix must be 4x4")
+    return m @ GL_TO_CV

@@ -1,0 +1,60 @@
+"""Detect a source folder's format and parse it into a ``SourceScene`` (cameras in the source world frame).
+
+Formats (each module's docstring gives its exact layout):
+
+- ``dtu``: DTU / NeuS, ``cameras_sphere.npz`` + ``image/`` or ``images/`` + optional ``mask/``.
+- ``blender``: NeRF synthetic, ``transforms_{train,test,val}.json`` (``camera_angle_x``, OpenGL poses, RGBA images).
+- ``ingp``: instant-ngp, ``transforms.json`` (``fl_x``/``fl_y``/``cx``/``cy``/``w``/``h``, optional distortion).
+- ``colmap``: ``sparse/0`` (or ``sparse/``) binary or text model + ``images/``.
+
+Optional extras, the same for every format:
+
+- Normal priors: a ``normals/`` (or ``normal/``) folder in the scene root holding, per image, ``<stem>.npy``
+  (float [H, W, 3]) or ``<stem>.png`` (8-bit RGB, n = rgb / 127.5 - 1), unit normals in the *camera* frame of that
+  image (OpenCV: x right, y down, z forward), same size as the image. ``normals/<relative image path>.npy`` is tried
+  first (e.g. ``normals/train/r_0.npy`` for Blender), then ``normals/<stem>.npy``.
+- Masks for formats without their own (COLMAP, instant-ngp without alpha): ``masks/<stem>.png``, white = object.
+- ``gt_mesh.ply``: ground-truth mesh in the source's world coordinates.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+from stages.common import InputError
+from stages.scene.formats import blender, colmap, dtu, ingp
+from stages.scene.source import SourceScene
+
+# Detection order matters: a Blender folder may also hold a transforms.json.
+FORMATS: dict[str, ModuleType] = {"dtu": dtu, "blender": blender, "ingp": ingp, "colmap": colmap}
+SIGNATURES = "cameras_sphere.npz (dtu), transforms_train.json (blender), transforms.json (ingp), sparse/0 (colmap)"
+
+
+def detect_format(folder: Path) -> str:
+    """Name of the first format whose files the folder has.
+
+    Raises:
+        InputError: the folder does not exist or matches no format.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "scene folder does not exist")
+    for name, module in FORMATS.items():
+        if module.detect(folder):
+            return name
+    raise InputError(folder, f"unknown scene format: expected one of {SIGNATURES}")
+
+
+def load_source(folder: Path, fmt: str = "auto") -> SourceScene:
+    """Parse a source folder (format detected when ``fmt`` is ``auto``) and validate its cameras and file lists."""
+    folder = Path(folder).resolve()
+    if fmt == "auto":
+        fmt = detect_format(folder)
+    elif fmt not in FORMATS:
+        raise InputError(folder, f"unknown scene format {fmt!r}: expected auto or one of {sorted(FORMATS)}")
+    elif not FORMATS[fmt].detect(folder):
+        raise InputError(folder, f"not a {fmt} scene: expected {SIGNATURES}")
+    scene = FORMATS[fmt].load(folder)
+    if not scene.views:
+        raise InputError(folder, "the scene has no views")
+    return scene

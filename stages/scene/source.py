@@ -1,0 +1,196 @@
+"""The in-memory *source* scene every loader returns, before selection, downscaling and normalisation.
+
+A loader only parses its format: cameras in the source's own world frame (OpenCV c2w, K in pixels with pixel centres
+at +0.5), where each image / mask / normal prior lives, and whatever the format knows about the object's extent.
+``stages.scene.prepare`` does the rest once for every format.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Union
+
+import cv2
+import numpy as np
+import trimesh
+from PIL import Image
+
+from stages.common import InputError
+
+ImageRef = Union[Path, np.ndarray]  # a file, or an in-memory array (generated scenes)
+
+
+@dataclass
+class SourceView:
+    """One calibrated view as the source describes it."""
+
+    name: str  # unique name, becomes the prepared file stem
+    K: np.ndarray  # [3, 3] pinhole intrinsics in pixels (pixel centres at +0.5)
+    c2w: np.ndarray  # [4, 4] camera-to-world, OpenCV convention, source world frame
+    width: int  # image width in pixels
+    height: int  # image height in pixels
+    image: ImageRef  # RGB(A) file, or uint8 array [H, W, 3|4]
+    mask: Optional[ImageRef] = None  # mask file (any channels, > 127 = object) or uint8 array [H, W]; alpha wins if None
+    normal: Optional[Path] = None  # normal prior: .npy float [H, W, 3] or 8-bit .png (n = rgb / 127.5 - 1), camera frame
+    split: Optional[str] = None  # the format's own split ("train" / "test" / "val"), None when it has none
+    dist: Optional[np.ndarray] = None  # OpenCV distortion (k1, k2, p1, p2[, k3, k4, k5, k6]) to undistort, None = pinhole
+    camera_file: Optional[Path] = None  # the file the camera came from (named in error messages)
+
+
+@dataclass
+class SourceScene:
+    """Every view of a source plus what the format knows about the object's placement."""
+
+    name: str  # scene name
+    format: str  # format name (dtu / blender / ingp / colmap / demo)
+    root: str  # folder (or generator name) the scene came from
+    views: list[SourceView]  # all views, in the format's canonical order (the order view indices refer to)
+    to_world: Optional[np.ndarray] = None  # [4, 4] normalised -> world similarity when the format defines one (DTU)
+    bounds: Optional[np.ndarray] = None  # [2, 3] object bounds in world coordinates when the format gives them
+    points: Optional[np.ndarray] = None  # [N, 3] sparse points in world coordinates (COLMAP)
+    gt_mesh: Optional[trimesh.Trimesh] = None  # ground-truth mesh in world coordinates, if known
+
+    @property
+    def has_split(self) -> bool:
+        """Whether the format carries its own train/test split."""
+        return any(v.split == "test" for v in self.views)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file from its header only.
+
+    Raises:
+        InputError: the file is missing or not a readable image.
+    """
+    if not path.is_file():
+        raise InputError(path, "missing image file")
+    try:
+        with Image.open(path) as im:
+            return int(im.width), int(im.height)
+    except Exception as e:  # PIL raises many types for garbage files
+        raise InputError(path, f"unreadable or corrupt image ({type(e).__name__})") from e
+
+
+def read_rgba(ref: ImageRef) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """Decode an image into uint8 RGB [H, W, 3] and its alpha [H, W] (uint8) when it has one."""
+    if isinstance(ref, np.ndarray):
+        img = ref
+    else:
+        img = cv2.imread(str(ref), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(ref, "unreadable or corrupt image")
+        if img.dtype == np.uint16:
+            img = (img // 257).astype(np.uint8)
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    if img.shape[2] == 4:
+        return np.ascontiguousarray(img[..., :3]), np.ascontiguousarray(img[..., 3])
+    return img, None
+
+
+def read_mask(ref: ImageRef) -> np.ndarray:
+    """Decode a mask into uint8 [H, W] (255 = object); colour masks use their brightest channel."""
+    if isinstance(ref, np.ndarray):
+        return ref
+    m = cv2.imread(str(ref), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise InputError(ref, "unreadable or corrupt mask")
+    if m.dtype == np.uint16:
+        m = (m // 257).astype(np.uint8)
+    if m.ndim == 3:
+        m = m[..., 3] if m.shape[2] == 4 else np.maximum(np.maximum(m[..., 0], m[..., 1]), m[..., 2])
+    return m
+
+
+def read_normal(path: Path) -> np.ndarray:
+    """Decode a normal prior into float32 [H, W, 3] unit vectors (camera frame, OpenCV)."""
+    if path.suffix.lower() == ".npy":
+        try:
+            n = np.load(path).astype(np.float32)
+        except Exception as e:
+            raise InputError(path, f"unreadable normal map ({type(e).__name__})") from e
+    else:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(path, "unreadable or corrupt normal map")
+        n = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 127.5 - 1.0
+    if n.ndim != 3 or n.shape[2] != 3:
+        raise InputError(path, f"normal map must be [H, W, 3], got {list(n.shape)}")
+    if not np.isfinite(n).all():
+        raise InputError(path, "normal map has non-finite values")
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)
+
+
+def find_normal(root: Path, relative: Path) -> Optional[Path]:
+    """Normal prior of an image: ``<root>/normal[s]/<relative without suffix>.{npy,png}``, else ``.../<stem>.*``."""
+    for folder in ("normals", "normal"):
+        base = root / folder
+        if not base.is_dir():
+            continue
+        for stem in (relative.with_suffix(""), Path(relative.stem)):
+            for ext in (".npy", ".png"):
+                p = base / stem.with_name(stem.name + ext)
+                if p.is_file():
+                    return p
+    return None
+
+
+def find_mask(root: Path, image: Path) -> Optional[Path]:
+    """Optional mask of an image in ``<root>/masks/``: ``<stem>.png`` or COLMAP's ``<image name>.png``."""
+    for name in (image.stem + ".png", image.name + ".png"):
+        p = root / "masks" / name
+        if p.is_file():
+            return p
+    return None
+
+
+def check_camera(view: SourceView, tol: float = 1e-3) -> SourceView:
+    """Validate a view's camera and snap its rotation to the nearest exact rotation.
+
+    Raises:
+        InputError: non-finite K or pose, non-positive focal length, or a rotation that is not orthonormal with det 1.
+    """
+    where = view.camera_file or view.name
+    K, c2w = np.asarray(view.K, np.float64), np.asarray(view.c2w, np.float64)
+    if K.shape != (3, 3) or c2w.shape != (4, 4):
+        raise InputError(where, f"view {view.name}: K must be 3x3 and the pose 4x4")
+    if not (np.isfinite(K).all() and np.isfinite(c2w).all()):
+        raise InputError(where, f"view {view.name}: non-finite camera (NaN or inf in K or pose)")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(where, f"view {view.name}: focal length must be positive, got {K[0, 0]:g}, {K[1, 1]:g}")
+    R = c2w[:3, :3]
+    ortho_err = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if ortho_err > tol or abs(det - 1.0) > tol or not np.allclose(c2w[3], [0, 0, 0, 1], atol=tol):
+        raise InputError(
+            where, f"view {view.name}: non-rigid pose (rotation error {ortho_err:.2g}, det {det:.4g}); expected a rotation"
+        )
+    u, _, vt = np.linalg.svd(R)
+    c2w = c2w.copy()
+    c2w[:3, :3] = u @ vt
+    c2w[3] = [0, 0, 0, 1]
+    view.K, view.c2w = K, c2w
+    return view
+
+
+def pinhole_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """[3, 3] pinhole intrinsics."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips y and z: OpenGL/Blender camera axes <-> OpenCV camera axes
+
+
+def load_gt_mesh(root: Path) -> Optional[trimesh.Trimesh]:
+    """Optional ground-truth mesh ``<root>/gt_mesh.ply`` (source world coordinates)."""
+    path = root / "gt_mesh.ply"
+    if not path.is_file():
+        return None
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:
+        raise InputError(path, f"unreadable mesh ({type(e).__name__})") from e
+    if len(mesh.faces) == 0:
+        raise InputError(path, "ground-truth mesh has no faces")
+    return mesh

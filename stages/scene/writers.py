@@ -1,0 +1,197 @@
+"""Write a prepared scene back out in each source format (DTU, Blender, instant-ngp, COLMAP).
+
+Used for round-trip tests of the loaders and to export a scene for other tools. Cameras are written in the *world*
+frame of the prepared scene (``scene.to_world`` applied); masks, normal priors and the ground-truth mesh go where the
+loaders look for them (see ``stages.scene.loaders``).
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+import pycolmap
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from stages.scene.model import Scene, View
+from stages.scene.normalize import c2w_to_world, transform_points
+from stages.scene.source import GL_TO_CV
+
+
+def _world_c2w(scene: Scene, view: View) -> np.ndarray:
+    return c2w_to_world(view.c2w, scene.to_world)
+
+
+def _w2c(scene: Scene, view: View) -> np.ndarray:
+    return np.linalg.inv(_world_c2w(scene, view))
+
+
+def _write_rgb(view: View, path: Path, with_alpha: bool) -> None:
+    """Copy a view's image, as RGBA (alpha = mask) when asked and the view has a mask."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mask = view.load_mask() if with_alpha else None
+    if mask is None:
+        shutil.copyfile(view.image, path)
+        return
+    bgr = cv2.imread(str(view.image), cv2.IMREAD_COLOR)
+    alpha = cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(path), np.dstack([bgr, alpha]))
+
+
+def _write_extras(scene: Scene, view: View, folder: Path, normal_rel: Path, mask_path: Optional[Path]) -> None:
+    """Normal prior at ``folder / normals / normal_rel`` and mask (any format) at ``mask_path``."""
+    if view.normal is not None:
+        out = folder / "normals" / normal_rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(view.normal, out)
+    if mask_path is not None and view.mask is not None:
+        mask_path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(view.mask, mask_path)
+
+
+def _write_gt_mesh(scene: Scene, folder: Path) -> None:
+    if scene.gt_mesh is not None:
+        mesh = trimesh.load(scene.gt_mesh, force="mesh", process=False)
+        mesh.vertices = transform_points(scene.to_world, np.asarray(mesh.vertices))
+        mesh.export(folder / "gt_mesh.ply")
+
+
+def _ordered(scene: Scene) -> list[View]:
+    """Train views then test views (the order view indices refer to after writing DTU / ingp / COLMAP)."""
+    return scene.train_views + scene.test_views
+
+
+def write_dtu(scene: Scene, folder: Path) -> Path:
+    """DTU / NeuS: ``cameras_sphere.npz`` (world_mat_i, scale_mat_i = to_world), ``image/``, ``mask/`` (RGB)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    cams = {}
+    for i, view in enumerate(_ordered(scene)):
+        name = f"{i:06d}"
+        K = np.asarray(view.K, np.float64).copy()
+        K[:2, 2] -= 0.5  # NeuS puts pixel centres on integers
+        P = np.eye(4)
+        P[:3] = K @ _w2c(scene, view)[:3]
+        cams[f"world_mat_{i}"] = P
+        cams[f"scale_mat_{i}"] = np.asarray(scene.to_world, np.float64)
+        _write_rgb(view, folder / "image" / f"{name}.png", with_alpha=False)
+        mask = view.load_mask()
+        if mask is not None:
+            (folder / "mask").mkdir(exist_ok=True)
+            cv2.imwrite(str(folder / "mask" / f"{name}.png"), np.repeat(mask[..., None].astype(np.uint8) * 255, 3, 2))
+        _write_extras(scene, view, folder, Path(f"{name}.npy"), None)
+    np.savez(folder / "cameras_sphere.npz", **cams)
+    _write_gt_mesh(scene, folder)
+    return folder
+
+
+def write_blender(scene: Scene, folder: Path) -> Path:
+    """NeRF / Blender: ``transforms_{train,test}.json`` + RGBA images in ``train/`` and ``test/``.
+
+    Raises:
+        ValueError: a view's principal point is not the image centre, or its focal lengths differ between views.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    for split in ("train", "test"):
+        views = scene.split(split)
+        if not views:
+            continue
+        v0 = views[0]
+        angle_x = 2.0 * math.atan(0.5 * v0.width / v0.K[0, 0])
+        angle_y = 2.0 * math.atan(0.5 * v0.height / v0.K[1, 1])
+        frames = []
+        for view in views:
+            K = view.K
+            if not (np.isclose(K[0, 2], 0.5 * view.width) and np.isclose(K[1, 2], 0.5 * view.height)):
+                raise ValueError(f"{view.name}: the Blender format needs the principal point at the image centre")
+            if not np.isclose(2.0 * math.atan(0.5 * view.width / K[0, 0]), angle_x):
+                raise ValueError(f"{view.name}: the Blender format needs one field of view per split")
+            _write_rgb(view, folder / split / f"{view.name}.png", with_alpha=True)
+            _write_extras(scene, view, folder, Path(split) / f"{view.name}.npy", None)
+            frames.append({
+                "file_path": f"./{split}/{view.name}",
+                "transform_matrix": (_world_c2w(scene, view) @ GL_TO_CV).tolist(),
+            })
+        data = {"camera_angle_x": angle_x, "frames": frames}
+        if not np.isclose(angle_x, angle_y):
+            data["camera_angle_y"] = angle_y
+        (folder / f"transforms_{split}.json").write_text(json.dumps(data, indent=1))
+    _write_gt_mesh(scene, folder)
+    return folder
+
+
+def write_ingp(scene: Scene, folder: Path) -> Path:
+    """instant-ngp: ``transforms.json`` (top-level intrinsics of the first view, per-frame intrinsics) + RGBA images."""
+    folder.mkdir(parents=True, exist_ok=True)
+    views = _ordered(scene)
+
+    def intr(v: View) -> dict:
+        return {"fl_x": v.K[0, 0], "fl_y": v.K[1, 1], "cx": v.K[0, 2], "cy": v.K[1, 2], "w": v.width, "h": v.height}
+
+    frames = []
+    for view in views:
+        _write_rgb(view, folder / "images" / f"{view.name}.png", with_alpha=True)
+        _write_extras(scene, view, folder, Path(f"{view.name}.npy"), None)
+        frames.append({
+            "file_path": f"images/{view.name}.png",
+            "transform_matrix": (_world_c2w(scene, view) @ GL_TO_CV).tolist(),
+            **intr(view),
+        })
+    data = {**intr(views[0]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
+    (folder / "transforms.json").write_text(json.dumps(data, indent=1))
+    _write_gt_mesh(scene, folder)
+    return folder
+
+
+def _nums(values) -> str:
+    """Space-separated full-precision floats (COLMAP text format)."""
+    return " ".join(repr(float(x)) for x in values)
+
+
+def write_colmap(scene: Scene, folder: Path, binary: bool = False, n_points: int = 2000) -> Path:
+    """COLMAP: ``sparse/0`` (one PINHOLE camera per view; points3D sampled on the GT mesh when known, without
+    tracks), ``images/``, ``masks/<name>.png``. Text model, or binary when ``binary``."""
+    model = folder / "sparse" / "0"
+    model.mkdir(parents=True, exist_ok=True)
+    cam_lines, img_lines = [], []
+    for i, view in enumerate(_ordered(scene), start=1):
+        K = view.K
+        cam_lines.append(f"{i} PINHOLE {view.width} {view.height} {_nums([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])}")
+        w2c = _w2c(scene, view)
+        qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
+        t = w2c[:3, 3]
+        img_lines.append(f"{i} {_nums([qw, qx, qy, qz, *t])} {i} {view.name}.png\n")
+        _write_rgb(view, folder / "images" / f"{view.name}.png", with_alpha=False)
+        _write_extras(scene, view, folder, Path(f"{view.name}.npy"), folder / "masks" / f"{view.name}.png")
+    pts_lines = []
+    if scene.gt_mesh is not None:
+        mesh = trimesh.load(scene.gt_mesh, force="mesh", process=False)
+        pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=0)
+        pts = transform_points(scene.to_world, pts)
+        pts_lines = [f"{j + 1} {_nums(p)} 128 128 128 0.5" for j, p in enumerate(pts)]
+    (model / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
+    (model / "images.txt").write_text("\n".join(img_lines) + "\n")
+    (model / "points3D.txt").write_text("\n".join(pts_lines) + "\n")
+    if binary:
+        rec = pycolmap.Reconstruction(str(model))
+        for name in ("cameras.txt", "images.txt", "points3D.txt"):
+            (model / name).unlink()
+        rec.write_binary(str(model))
+    _write_gt_mesh(scene, folder)
+    return folder
+
+
+WRITERS: dict[str, Callable[[Scene, Path], Path]] = {
+    "dtu": write_dtu, "blender": write_blender, "ingp": write_ingp, "colmap": write_colmap,
+}
+
+
+def write_scene(scene: Scene, folder: Path, fmt: str) -> Path:
+    """Write ``scene`` into ``folder`` in format ``fmt`` (dtu / blender / ingp / colmap). Returns the folder."""
+    if fmt not in WRITERS:
+        raise ValueError(f"unknown format {fmt!r}: expected one of {sorted(WRITERS)}")
+    return WRITERS[fmt](scene, Path(folder))

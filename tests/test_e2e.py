@@ -1,0 +1,79 @@
+"""One tiny end-to-end SurfaceSplat run through Luigi: full cycle, cached rerun, second cycle only, CLI errors."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def cli(workdir: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pipeline.cli", *args, "--workdir", str(workdir)]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if check and res.returncode != 0:
+        raise AssertionError(f"{cmd} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
+    return res
+
+
+def stage_folders(workdir: Path) -> set[str]:
+    return {str(p.relative_to(workdir)) for p in workdir.glob("demo/*/*") if (p / "manifest.json").exists()}
+
+
+@pytest.fixture(scope="module")
+def one_cycle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    workdir = tmp_path_factory.mktemp("e2e")
+    cli(workdir, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
+    return workdir
+
+
+def test_one_cycle_outputs(one_cycle: Path) -> None:
+    result = one_cycle / "demo" / "result"
+    for name in ("mesh.ply", "gaussians.ply", "metrics.json", "report/index.html", "report/summary.md"):
+        assert (result / name).exists(), name
+    metrics = json.loads((result / "metrics.json").read_text())
+    assert metrics["mesh"]["chamfer"] > 0 and metrics["images"]["mean"]["psnr"] > 5
+    stages = {p.split("/")[1] for p in stage_folders(one_cycle)}
+    assert {"PrepareScene", "SparsePoints", "CoarseSDF", "ExtractMesh", "SamplePoints", "TrainGaussians",
+            "ExpandPoses", "RenderNovelViews", "FineSDF", "Evaluate", "SurfaceSplatCycle"} <= stages
+    assert not list(one_cycle.glob("demo/*/*.partial"))
+
+
+def test_identical_rerun_is_fast_and_does_nothing(one_cycle: Path) -> None:
+    before = stage_folders(one_cycle)
+    start = time.time()
+    res = cli(one_cycle, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
+    elapsed = time.time() - start
+    assert stage_folders(one_cycle) == before
+    assert "ran successfully" not in res.stdout  # Luigi's summary lists nothing as run
+    assert "complete" in res.stdout
+    assert elapsed < 10  # the issue's 3 s is measured in bench/pipeline.py; this guards against doing work
+
+
+def test_second_cycle_runs_only_cycle_two_stages(one_cycle: Path) -> None:
+    before = stage_folders(one_cycle)
+    cli(one_cycle, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml", "--cycles", "2")
+    new = {p.split("/")[1] for p in stage_folders(one_cycle) - before}
+    assert new == {"SamplePoints", "TrainGaussians", "RenderNovelViews", "FineSDF", "Evaluate", "SurfaceSplatCycle"}
+    status = cli(one_cycle, "status", "--scene", "demo", "--config", "configs/tiny.yaml", "--cycles", "2").stdout
+    assert "FineSDF[cycle 2]" in status and "missing" not in status
+
+
+def test_unknown_config_key_fails_clearly(tmp_path: Path) -> None:
+    res = cli(tmp_path, "run", "SurfaceSplatCycle", "--scene", "demo", "--set", "fine_sdf.iteratons=3", check=False)
+    assert res.returncode != 0 and "unknown config key 'fine_sdf.iteratons'" in res.stderr
+    assert not (tmp_path / "demo").exists()
+
+
+def test_bad_scene_fails_with_file_named(tmp_path: Path) -> None:
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "notes.txt").write_text("no cameras here")
+    res = cli(tmp_path / "w", "run", "PrepareScene", "--scene", str(scene), check=False)
+    assert res.returncode != 0
+    assert str(scene) in res.stdout + res.stderr
+    assert not list((tmp_path / "w").glob("scene/PrepareScene/*"))
