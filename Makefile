@@ -2,6 +2,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 WORKERS ?= 1
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test bench clean-workdir
 

@@ -3,7 +3,12 @@
 ``luigi --module pipeline SurfaceSplatCycle --scene demo --local-scheduler`` finds every task here.
 """
 import logging
+import os
 from pathlib import Path
+
+# Busy-waiting OpenMP threads make torch ~15x slower on a shared 2-core machine (measured by bench/rasterizer.py);
+# must be set before torch is first imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import luigi.configuration
 

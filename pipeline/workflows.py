@@ -69,8 +69,29 @@ class Evaluate(SceneStage):
         return run_evaluate(self.scene_dir, self.typed("evaluate"), out_dir, mesh=mesh, renders_dir=renders,
                             progress=progress)
 
-    def metrics(self) -> dict[str, Any]:
-        return json.loads((self.folder.root / "metrics.json").read_text())
+    def summary(self) -> dict[str, Any]:
+        """Headline numbers of a completed evaluation (first F-score threshold)."""
+        return summarize(json.loads((self.folder.root / "metrics.json").read_text()))
+
+
+SUMMARY_KEYS = ["chamfer", "f1", "precision", "recall", "normal_consistency", "psnr", "psnr_f", "ssim"]
+
+
+def summarize(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Flatten metrics.json into the table columns ``SUMMARY_KEYS`` (None where not evaluated)."""
+    mesh = metrics.get("mesh") or {}
+    fscore = (mesh.get("fscore") or [{}])[0]
+    images = (metrics.get("images") or {}).get("mean") or {}
+    return {
+        "chamfer": mesh.get("chamfer"),
+        "f1": fscore.get("f1"),
+        "precision": fscore.get("precision"),
+        "recall": fscore.get("recall"),
+        "normal_consistency": mesh.get("normal_consistency"),
+        "psnr": images.get("psnr"),
+        "psnr_f": images.get("psnr_f"),
+        "ssim": images.get("ssim"),
+    }
 
 
 class _Published(StageTask):
@@ -172,7 +193,7 @@ class SDFOnly(StageTask):
         return {"eval": self.clone(Evaluate, method="sdf_only")}
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        return json.loads((self.inp("eval") / "metrics.json").read_text()).get("summary", {})
+        return self.upstream()["eval"].summary()
 
 
 class GaussiansOnly(StageTask):
@@ -182,7 +203,7 @@ class GaussiansOnly(StageTask):
         return {"eval": self.variant(Evaluate, "sample_points.init=colmap", method="gaussians_only")}
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        return json.loads((self.inp("eval") / "metrics.json").read_text()).get("summary", {})
+        return self.upstream()["eval"].summary()
 
 
 # label, method, cycle, extra overrides
@@ -222,11 +243,9 @@ class Ablation(StageTask):
         }
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        keys = ["chamfer", "f1", "precision", "recall", "normal_consistency", "psnr", "psnr_f", "ssim"]
-        table = []
-        for i, (label, method, cycle, extra) in enumerate(self.rows()):
-            summary = json.loads((self.inp(f"row{i}") / "metrics.json").read_text()).get("summary", {})
-            table.append({"method": label, **{k: summary.get(k) for k in keys}})
+        keys = SUMMARY_KEYS
+        up = self.upstream()
+        table = [{"method": label, **up[f"row{i}"].summary()} for i, (label, *_) in enumerate(self.rows())]
         with open(out_dir / "ablation.csv", "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=["method", *keys])
             writer.writeheader()

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 from dataclasses import asdict, fields, is_dataclass
-from typing import Any, Callable, Iterable, Iterator, Optional, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, TypeVar
 
-import torch
+if TYPE_CHECKING:
+    import torch
+
 from tqdm.auto import tqdm
 
 T = TypeVar("T")
@@ -57,8 +59,10 @@ def track(
     bar.close()
 
 
-def resolve_device(name: str = "auto") -> torch.device:
+def resolve_device(name: str = "auto") -> "torch.device":
     """``auto`` picks CUDA when available, else CPU; anything else is passed to ``torch.device``."""
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)

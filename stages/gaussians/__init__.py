@@ -1,0 +1,1 @@
+"""3D Gaussian Splatting: spherical harmonics, differentiable rasterizer, Gaussian model and training."""
