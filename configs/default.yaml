@@ -8,20 +8,20 @@ scene:                  # PrepareScene: loading and normalising the source scene
   format: auto          # auto | dtu | blender | ingp | colmap — source layout; auto detects it
   train_views: null     # list of view indices for training (e.g. DTU 3-view [25, 22, 28]); null = by n_train / all
   n_train: null         # number of training views chosen evenly when train_views is null; null = all non-test views
-  test_views: null      # list of held-out view indices; null = the format's test split / views not used for training
+  test_views: null      # list of held-out view indices; null = the format's test split, else views not used for training
   n_test: null          # cap on the number of held-out views (evenly spaced); null = all
-  downscale: 1          # integer image downscale factor
+  downscale: 1          # integer image downscale factor (K scaled with it)
   background: white     # white | black | none — composite images over this colour where a mask/alpha exists
   bbox_padding: 0.05    # relative padding of the object bounding box
 
-demo:                   # the built-in synthetic `demo` scene (stages/scene/demo.py)
-  resolution: 96        # image width = height in pixels
+demo:                   # the built-in synthetic `demo` scene: a textured mug rendered from two rings (stages/scene/demo.py)
+  resolution: 128       # image width = height in pixels
   n_train: 10           # training views on a ring around the object
-  n_test: 20            # held-out views on a second, offset ring
-  focal: 1.2            # focal length relative to the image width
-  radius: 3.0           # camera distance from the object centre
-  elevation: 25.0       # mean camera elevation in degrees
-  seed: 0               # texture / jitter seed (the scene is deterministic)
+  n_test: 20            # held-out views on a second ring, offset in azimuth and 10 degrees higher
+  focal: 1.4            # focal length relative to the image width
+  radius: 2.5           # camera distance from the object centre
+  elevation: 25.0       # mean elevation of the training ring in degrees
+  seed: 0               # texture palette / camera jitter seed (the scene is deterministic)
 
 sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation with known poses
   max_image_size: 1600  # SIFT on images downscaled to at most this many pixels (longest side)
@@ -32,15 +32,94 @@ sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation
 coarse_sdf: {}          # CoarseSDF (stages/sdf/config.py) — filled by the SDF stage
 mesh: {}                # ExtractMesh (stages/sdf/config.py)
 fine_sdf: {}            # FineSDF (stages/sdf/config.py)
-sample_points: {}       # SamplePoints (stages/gaussians/config.py)
-gaussians: {}           # TrainGaussians (stages/gaussians/config.py)
-expand_poses: {}        # ExpandPoses (stages/poses.py)
-novel_views: {}         # RenderNovelViews (stages/gaussians/config.py)
+sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
+  init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
+  points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)
+  use_mask: true        # keep only depth pixels inside the view's object mask when it has one
+  background_margin: 0.02  # sparse points count as background when farther than this from the mesh
+  n_random: 10000       # random points inside the bbox when init=colmap finds no sparse points
+  seed: 0               # random seed of the pixel / random-point sampling
+gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gaussians/config.py)
+  iterations: 7000      # optimisation steps, one training view each
+  sh_degree: 3          # maximum spherical-harmonics degree
+  sh_increase_every: 1000  # raise the active SH degree by one every this many steps
+  init_opacity: 0.1     # opacity of freshly initialised Gaussians
+  position_lr_init: 1.6e-4  # position learning rate at step 0 (times the scene extent)
+  position_lr_final: 1.6e-6  # position learning rate at the last step (times the scene extent)
+  feature_lr: 2.5e-3    # learning rate of the SH DC colour (higher orders use feature_lr / 20)
+  opacity_lr: 0.05      # learning rate of the opacity logits
+  scaling_lr: 5.0e-3    # learning rate of the log scales
+  rotation_lr: 1.0e-3   # learning rate of the raw quaternions
+  lambda_dssim: 0.2     # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
+  densify_from: 500     # first step of densification
+  densify_until: 3500   # last step of densification (about half of the iterations)
+  densify_every: 100    # densify / prune period in steps
+  densify_grad_threshold: 2.0e-4  # mean NDC-space gradient norm above which a Gaussian is cloned or split
+  percent_dense: 0.01   # clone if max scale <= percent_dense * extent, else split
+  opacity_reset_every: 3000  # reset opacities to min(o, 0.01) with this period (0 = never)
+  min_opacity: 0.005    # prune Gaussians more transparent than this
+  max_screen_size: 0.0  # after the first reset, prune Gaussians with a screen radius above this (px; 0 = off)
+  max_world_size: 0.1   # after the first opacity reset, prune Gaussians larger than this times the extent
+  max_gaussians: 0      # stop cloning/splitting once the model holds this many Gaussians (0 = no cap)
+  backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
+  checkpoint_every: 1000  # write checkpoint.pt every this many steps
+  log_every: 50         # append a row to log.csv every this many steps
+  seed: 0               # random seed
+expand_poses:           # ExpandPoses: new camera poses from the training cameras (stages/poses.py)
+  mode: spline          # spline = between the training cameras, perturb = jittered around them
+  n_views: 10           # number of new poses (paper: 10 novel renders per cycle)
+  spline_orientation: interpolate  # interpolate = rotation spline, look_at = aim at centre
+  closed_max_gap_deg: 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this
+  perturb_sigma: 0.1    # std of the position noise, relative to the camera's distance from the centre
+  seed: 0               # random seed of the perturbation
+novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stages/gaussians/config.py)
+  alpha_threshold: 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
+  write_masks: true     # also write masks/ (FineSDF can then use the rendered views with a mask loss)
+  backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
+tsdf:                   # GaussianMesh: TSDF fusion of 3DGS depth, the 3DGS-only baseline mesh (stages/tsdf.py)
+  voxel_length: 0.002   # TSDF voxel edge, relative to the scene bbox diagonal (2DGS DTU: 0.004 at diag ~2)
+  sdf_trunc: 5.0        # truncation distance of the signed distance, in voxels (2DGS: 5)
+  depth_trunc: 0.0      # ignore rendered depth beyond this (normalised units); 0 = farthest scene-bbox corner
+  alpha_threshold: 0.8  # a pixel's depth is fused only where the rendered opacity exceeds this (drops rims)
+  n_interpolated: 0     # extra poses spline-interpolated between training cameras (0 = training views only)
+  crop_to_bbox: true    # drop triangles with a vertex outside the scene bbox (background Gaussians)
+  min_weight: 1.0       # mesh only voxels observed (within the truncation band) by at least this many views
+  backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
 evaluate: {}            # Evaluate (stages/evaluate/config.py)
-neusg: {}               # NeuSG joint optimisation (stages/neusg/config.py)
+neusg:                  # NeuSG joint SDF + Gaussian optimisation (stages/neusg/config.py); the SDF side reads fine_sdf
+  eikonal_weight: 0.1   # w_eik: replaces fine_sdf.eikonal_weight in the joint stage (NeuSG: 0.1)
+  pt_weight: 1.0        # w_pt of L_pt = mean |f(p_i)| (Gaussian centres onto the zero level set)
+  scale_weight: 100.0   # w_scale of L_scale = mean |min_k s_ik| (flat Gaussians)
+  align_weight: 1.0     # w_align of L_align = mean |1 - |n_i . grad f / |grad f||| (thin axis along the normal)
+  pt_to_sdf: true       # L_pt updates the SDF grid (in the SDF steps)
+  pt_to_gaussians: true # L_pt updates the Gaussian centres (in the Gaussian phases)
+  align_to_sdf: false   # L_align also updates the SDF through its gradient (paper: no)
+  align_to_gaussians: true  # L_align updates the Gaussian rotations (in the Gaussian phases)
+  points_per_step: 0    # Gaussian centres drawn at random for L_pt / L_align per SDF step (0 = all)
+  point_min_opacity: 0.0  # Gaussians more transparent than this give no L_pt / L_align (0 = all)
+  gaussian_phase_every: 100000  # SDF steps between Gaussian phases, in paper units (times schedule_ratio)
+  gaussian_phase_steps: 30000  # Gaussian steps per phase, in paper units (times schedule_ratio; 0 = none)
+  schedule_ratio: 0.0   # scale of the two above; 0 = fine_sdf.iterations / 500000 (the paper's pattern)
+  gaussian_position_lr_init: 1.6e-5  # centre learning rate at the first Gaussian step (times the extent)
+  gaussian_position_lr_final: 1.6e-6  # centre learning rate at the last Gaussian step (times the extent)
+  gaussian_scaling_lr: 5.0e-3  # learning rate of the log scales in the Gaussian phases
+  gaussian_rotation_lr: 1.0e-3  # learning rate of the raw quaternions in the Gaussian phases
+  gaussian_backend: auto  # rasterizer of the Gaussian phases: auto, torch, reference, gsplat
+  seed: 0               # random seed (point draws, Gaussian view order)
 
 cycle:                  # SurfaceSplatCycle
   cycles: 1             # number of SDF -> 3DGS -> SDF cycles (overridden by --cycles)
   neusg_constraints: false  # add NeuSG's L_pt / L_scale / L_align between fine SDF and the cycle's Gaussians
 
-cluster: {}             # cluster submission (pipeline/cluster.py)
+cluster:                # cluster submission (pipeline/cluster.py); never part of a signature
+  backend: local        # local | slurm — run stages in the Luigi workers, or one Slurm job per stage (sbatch)
+  partition: ""         # Slurm partition (--partition) of every job; empty = the cluster's default partition
+  gpu_partition: ""     # partition of GPU stages (when gpus > 0); empty = partition
+  cpus: 4               # CPUs of each job (--cpus-per-task)
+  mem: 16G              # memory of each job (--mem); empty = the partition's default
+  time: "04:00:00"      # wall-time limit of each job (--time; quote it, YAML reads 4:00:00 as a number)
+  gpus: 1               # GPUs (--gpus) of GPU stages (SDF, 3DGS, novel views, TSDF, NeuSG); 0 = no GPU
+  extra_flags: ""       # more sbatch flags for every job, shell-split (e.g. "--account=proj --qos=normal")
+  overrides: {}         # {StageName: {cpus, mem, time, partition, gpus, extra_flags}}, e.g. {FineSDF: {mem: 32G}}
+  poll_seconds: 10.0    # how often a waiting worker asks `scontrol show job` for the job's state
+  python: ""            # Python interpreter on the compute nodes; empty = the one running Luigi

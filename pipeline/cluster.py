@@ -15,6 +15,7 @@ the checkpoint in its partial folder. Luigi 3.8 has no Slurm support, hence ``sb
 """
 from __future__ import annotations
 
+import getpass
 import hashlib
 import json
 import logging
@@ -27,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Optional
+
+from luigi.task_register import Register, TaskClassNotFoundException
 
 from pipeline.config import ConfigError, section
 from pipeline.settings import ClusterConfig
@@ -125,6 +128,10 @@ def cluster_config(cfg: Mapping[str, Any]) -> ClusterConfig:
     if conf.backend not in ("local", "slurm"):
         raise ConfigError(f"cluster.backend: expected 'local' or 'slurm', got {conf.backend!r}")
     for stage, values in (conf.overrides or {}).items():
+        try:
+            Register.get_task_cls(stage)
+        except TaskClassNotFoundException:
+            raise ConfigError(f"cluster.overrides: {stage!r} is not a task name") from None
         unknown = sorted(set(values or {}) - set(OVERRIDE_KEYS))
         if unknown:
             raise ConfigError(f"cluster.overrides.{stage}: unknown keys {unknown}; valid: {list(OVERRIDE_KEYS)}")
@@ -226,7 +233,7 @@ def live_job(files: JobFiles, name: str) -> Optional[str]:
         info = job_state(recorded)
         if info is not None and info[0] in ACTIVE_STATES and info[1] == name:
             return recorded
-    proc = _slurm(["squeue", "--noheader", "--me", f"--name={name}", "--format=%i %T"])
+    proc = _slurm(["squeue", "--noheader", f"--user={getpass.getuser()}", f"--name={name}", "--format=%i %T"])
     if proc.returncode != 0:
         raise ClusterError(f"squeue: {proc.stderr.strip()}")
     for line in proc.stdout.splitlines():
@@ -241,6 +248,7 @@ def live_job(files: JobFiles, name: str) -> Optional[str]:
 def submit(task: "StageTask", conf: ClusterConfig, files: JobFiles) -> str:
     """Submit ``task``'s job and record its id; returns the job id."""
     write_request(task, files)
+    files.progress.unlink(missing_ok=True)  # an earlier job's progress
     cmd = sbatch_command(task, conf, files)
     with open(files.log, "a") as fh:
         fh.write(f"==== {time.strftime('%Y-%m-%dT%H:%M:%S%z')} submitting {type(task).__name__} {task.signature}\n")

@@ -69,8 +69,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
 def _check_known(tree: Mapping[str, Any], defaults: Mapping[str, Any], origin: str) -> None:
     valid = _flatten(defaults)
     sections = {k for k in valid} | {k.rsplit(".", 1)[0] for k in valid if "." in k}
+    free = tuple(k + "." for k, v in valid.items() if isinstance(v, Mapping))  # `{}` defaults: free-form mappings
     for key, value in _flatten(tree).items():
-        if key in valid or (isinstance(value, Mapping) and key in sections):
+        if key in valid or (isinstance(value, Mapping) and key in sections) or key.startswith(free):
             continue
         close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.0)
         hint = f"; did you mean '{close[0]}'?" if close else ""
