@@ -23,11 +23,18 @@ demo:                   # the built-in synthetic `demo` scene: a textured mug re
   elevation: 25.0       # mean elevation of the training ring in degrees
   seed: 0               # texture palette / camera jitter seed (the scene is deterministic)
 
-sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation with known poses
+sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation with known poses (stages/sparse.py)
   max_image_size: 1600  # SIFT on images downscaled to at most this many pixels (longest side)
   max_num_features: 8192  # SIFT features per image
+  matcher: epipolar     # epipolar: matches guided by the known cameras | exhaustive: COLMAP matching + RANSAC
+  max_epipolar_error: 4.0  # epipolar matcher: max distance (px) of a match to the epipolar lines, both ways
+  max_ratio: 0.7        # SIFT ratio test (best / second-best descriptor angle; COLMAP's own default is 0.8)
+  max_distance: 0.7     # maximum descriptor angle (radians) of a match
+  min_num_inliers: 15   # verified matches an image pair needs to be used for triangulation
   min_tri_angle: 1.5    # minimum triangulation angle in degrees
   max_reproj_error: 4.0 # maximum reprojection error in pixels for a triangulated point
+  min_track_length: 2   # minimum number of images observing a kept point (2 keeps two-view tracks)
+  seed: 0               # RANSAC / triangulation random seed (deterministic output)
 
 coarse_sdf: {}          # CoarseSDF (stages/sdf/config.py) — filled by the SDF stage
 mesh: {}                # ExtractMesh (stages/sdf/config.py)
@@ -85,7 +92,16 @@ tsdf:                   # GaussianMesh: TSDF fusion of 3DGS depth, the 3DGS-only
   crop_to_bbox: true    # drop triangles with a vertex outside the scene bbox (background Gaussians)
   min_weight: 1.0       # mesh only voxels observed (within the truncation band) by at least this many views
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
-evaluate: {}            # Evaluate (stages/evaluate/config.py)
+evaluate:               # Evaluate: mesh vs GT mesh (world units of the source) and renders vs held-out views
+  n_samples: 1000000    # points sampled (area-weighted) on each surface, after cropping
+  seed: 0               # surface sampling seed
+  crop: true            # cut both surfaces to the object bounds (scene.bbox padded by crop_padding) before sampling
+  crop_padding: 0.05    # padding of the crop box, relative to the bbox size on each axis
+  max_dist: 0.0         # DTU-style outlier cap (world units): larger distances are left out of the means; 0 = off
+  thresholds_rel: [0.005, 0.01, 0.02]  # F-score thresholds as fractions of the GT bbox diagonal
+  thresholds_abs: []    # extra F-score thresholds in world units (MobileBrick: [0.0025, 0.005] m)
+  lpips: true           # compute LPIPS when the `lpips` package (and its weights) is available
+  lpips_net: alex       # LPIPS backbone: alex | vgg | squeeze
 neusg:                  # NeuSG joint SDF + Gaussian optimisation (stages/neusg/config.py); the SDF side reads fine_sdf
   eikonal_weight: 0.1   # w_eik: replaces fine_sdf.eikonal_weight in the joint stage (NeuSG: 0.1)
   pt_weight: 1.0        # w_pt of L_pt = mean |f(p_i)| (Gaussian centres onto the zero level set)

@@ -6,3 +6,7 @@ scene:
   test_views: [1, 2, 9, 10, 11, 12, 14, 15, 23, 24, 26, 27, 29, 30, 31, 32, 33, 34, 35, 41, 42, 43, 45, 46, 47]
   downscale: 4
   background: black
+sparse:
+  max_image_size: 800   # SIFT at half resolution: the epipolar matcher costs ~8 s per pair at full size on CPU
+evaluate:
+  max_dist: 20.0        # DTU-style outlier cap in millimetres

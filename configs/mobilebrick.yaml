@@ -3,3 +3,5 @@
 scene:
   n_train: 10
   background: white
+evaluate:
+  thresholds_abs: [0.0025, 0.005]   # MobileBrick F1 thresholds in metres (2.5 mm, 5 mm)

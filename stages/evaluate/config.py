@@ -1,0 +1,19 @@
+"""Evaluate settings."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class EvaluateConfig:
+    """Mesh and image metrics settings (distances in the scene's source world units)."""
+
+    n_samples: int = 1_000_000  # points sampled (area-weighted) on each surface, after cropping
+    seed: int = 0  # surface sampling seed
+    crop: bool = True  # cut both meshes to the object bounds (scene.bbox padded by crop_padding) before sampling
+    crop_padding: float = 0.05  # padding of the crop box, relative to the bbox size on each axis
+    max_dist: float = 0.0  # DTU-style outlier cap (world units): larger distances are left out of the means; 0 = off
+    thresholds_rel: tuple[float, ...] = (0.005, 0.01, 0.02)  # F-score thresholds as fractions of the GT bbox diagonal
+    thresholds_abs: tuple[float, ...] = ()  # extra F-score thresholds in world units (MobileBrick: 0.0025, 0.005 m)
+    lpips: bool = True  # compute LPIPS when the `lpips` package (and its weights) is available
+    lpips_net: str = "alex"  # LPIPS backbone: alex | vgg | squeeze
