@@ -36,9 +36,83 @@ sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation
   min_track_length: 2   # minimum number of images observing a kept point (2 keeps two-view tracks)
   seed: 0               # RANSAC / triangulation random seed (deterministic output)
 
-coarse_sdf: {}          # CoarseSDF (stages/sdf/config.py) — filled by the SDF stage
-mesh: {}                # ExtractMesh (stages/sdf/config.py)
-fine_sdf: {}            # FineSDF (stages/sdf/config.py)
+coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/config.py CoarseSDFConfig)
+  iterations: 10000      # training iterations
+  batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
+  step_ratio: 0.5        # ray-marching step in voxels
+  gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+  feature_channels: 12   # channels of the colour feature grid
+  lr_sdf: 0.005          # Adam learning rate of the SDF grid (normalised length units)
+  lr_feature: 0.1        # Adam learning rate of the feature grid
+  lr_net: 0.001          # Adam learning rate of the colour MLP(s)
+  lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
+  inv_s_start: 5.0       # NeuS inverse standard deviation s at iteration 0
+  inv_s_end: 205.0       # s at the last iteration (linear schedule)
+  rgb_loss: mse          # photometric loss: mse | l1
+  tv_sdf_weight: 0.1     # weight of the total-variation gradient on the SDF grid (added to touched voxels)
+  tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+  tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
+  eikonal_weight: 0.0    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+  mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
+  normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
+  fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  net_width: 128         # hidden width of the colour MLP(s)
+  net_depth: 3           # hidden layers of the colour MLP(s)
+  viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
+  band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
+  occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
+  log_every: 100         # iterations between log.csv rows
+  checkpoint_every: 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+  render_test: true      # render the scene's test views into renders/test/ at the end
+  render_chunk: 4096     # rays per chunk when rendering full images
+  seed: 0                # random seed (ray batches, jitter, network init)
+  resolution: 96         # grid resolution: cube root of the number of voxels inside the bounding box
+  hull_resolution: 64    # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
+  mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
+  bbox_padding: 0.05     # relative padding of the visual-hull bounding box
+  init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
+mesh:                   # ExtractMesh: marching cubes + largest-component cleaning (stages/sdf/config.py MeshConfig)
+  resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
+  clean: true            # keep only the largest connected component (by face count)
+  chunk: 4194304         # points per chunk of the trilinear resampling
+fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extra views (stages/sdf/config.py FineSDFConfig)
+  iterations: 20000      # training iterations
+  batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
+  step_ratio: 0.5        # ray-marching step in voxels
+  gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+  feature_channels: 12   # channels of the colour feature grid
+  lr_sdf: 0.002          # Adam learning rate of the SDF grid
+  lr_feature: 0.1        # Adam learning rate of the feature grid
+  lr_net: 0.001          # Adam learning rate of the colour MLP(s)
+  lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
+  inv_s_start: 200.0     # NeuS s at iteration 0
+  inv_s_end: 1000.0      # NeuS s at the last iteration (linear schedule)
+  rgb_loss: mse          # photometric loss: mse | l1
+  tv_sdf_weight: 0.05    # weight of the total-variation gradient on the SDF grid
+  tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient
+  tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
+  eikonal_weight: 0.0    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+  mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
+  normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
+  fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  net_width: 128         # hidden width of the colour MLP(s)
+  net_depth: 3           # hidden layers of the colour MLP(s)
+  viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
+  band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
+  occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
+  log_every: 100         # iterations between log.csv rows
+  checkpoint_every: 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+  render_test: true      # render the scene's test views into renders/test/ at the end
+  render_chunk: 4096     # rays per chunk when rendering full images
+  seed: 0                # random seed (ray batches, jitter, network init)
+  resolution_start: 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
+  resolution: 256        # final grid resolution after progressive upsampling
+  upsample_at: [15000]   # iterations at which the grid is upsampled (geometric steps to `resolution`)
+  position_freqs: 6      # positional-encoding frequencies of the position for the first (geometry) colour net
+  geo_rgb_weight: 1.0    # weight of the RGB loss on the first colour net's output (the second gets 1)
+  extra_weight: 1.0      # loss weight of the rays of the extra (3DGS-rendered) views
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
   init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
   points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)

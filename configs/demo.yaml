@@ -3,12 +3,54 @@
 demo: {}
 scene: {}
 sparse: {}
-coarse_sdf: {}
-mesh: {}
-fine_sdf: {}
-sample_points: {}
-gaussians: {}
+coarse_sdf:
+  resolution: 64        # 64^3 grid instead of 96^3 (CPU budget: <= 2 min on 2 cores)
+  iterations: 600       # instead of 10k
+  batch_rays: 1024      # instead of 8192
+  net_width: 64         # smaller colour MLP
+  net_depth: 2          # smaller colour MLP
+  hull_resolution: 48   # carving grid for 128 px masks
+  lr_feature: 0.03      # fewer, noisier per-voxel gradients than at full size: a calmer feature grid
+  inv_s_end: 120.0      # a short schedule: stop sharpening earlier
+  tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient (few rays per voxel)
+  log_every: 50         # log rows for a short run
+  checkpoint_every: 200 # checkpoints for a short run
+mesh:
+  resolution: 128       # marching cubes at 128^3 instead of 512^3
+fine_sdf:
+  resolution_start: 80  # 80^3 -> 96^3 instead of 160^3 -> 256^3 (CPU budget: <= 3 min on 2 cores)
+  resolution: 96        # final grid
+  upsample_at: [300]    # one progressive upsampling step
+  iterations: 500       # instead of 20k
+  batch_rays: 1024      # instead of 8192
+  net_width: 64         # smaller colour MLPs
+  net_depth: 2          # smaller colour MLPs
+  position_freqs: 4     # smaller positional encoding of the geometry colour net
+  lr_feature: 0.03      # calmer feature grid (as coarse_sdf)
+  inv_s_start: 120.0    # continue from the coarse schedule's end
+  inv_s_end: 300.0      # sharper than coarse, less than the full-size 1000
+  tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient
+  log_every: 50         # log rows for a short run
+  checkpoint_every: 200 # checkpoints for a short run
+sample_points:
+  points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
+gaussians:              # 7k-iteration graphdeco schedule scaled to 600 (<= 2.5 min on 2 cores)
+  iterations: 600       # instead of 7000
+  sh_increase_every: 100  # SH degree 3 reached at step 300
+  densify_from: 50      # instead of 500
+  densify_until: 300    # half of the run, as at full size
+  densify_every: 25     # instead of 100 (2.5 passes over 10 views per densification)
+  opacity_reset_every: 250  # one reset, at ~3/7 of the run as at full size
+  max_gaussians: 20000  # cap on the model size (CPU budget)
+  checkpoint_every: 200 # checkpoints for a short run
+  log_every: 20         # log rows for a short run
 expand_poses: {}
 novel_views: {}
-evaluate: {}
-neusg: {}
+tsdf:
+  voxel_length: 0.005   # coarser voxels for 96 px images
+evaluate:
+  n_samples: 200000     # enough for the demo object, ~1 s per mesh
+neusg:
+  points_per_step: 4096 # a random subset of the Gaussian centres in L_pt each SDF step (CPU budget)
+  gaussian_scaling_lr: 0.05  # 10x: the scaled schedule has 150 Gaussian steps (paper: 150k) to flatten them ...
+  gaussian_rotation_lr: 0.01  # 10x: ... and to turn their thin axes onto the SDF normals

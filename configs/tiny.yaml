@@ -1,14 +1,60 @@
 # Test preset: a tiny demo scene and a few iterations per stage, so an end-to-end run takes seconds.
 # Used by tests/ (and handy for smoke runs). Only the keys that differ from configs/default.yaml.
-demo: {}
+demo:
+  resolution: 48        # tiny images
+  n_train: 6            # a few training views
+  n_test: 2             # two held-out views
 scene: {}
-sparse: {}
-coarse_sdf: {}
-mesh: {}
-fine_sdf: {}
-sample_points: {}
-gaussians: {}
-expand_poses: {}
+sparse:
+  min_num_inliers: 4    # 48 px images have ~15 SIFT keypoints; keeps a few points so the non-empty path runs
+coarse_sdf:
+  resolution: 24        # tiny grid
+  iterations: 30        # seconds
+  batch_rays: 256       # small batches
+  net_width: 32         # tiny colour MLP
+  net_depth: 1          # tiny colour MLP
+  feature_channels: 4   # tiny feature grid
+  hull_resolution: 24   # tiny carving grid
+  inv_s_end: 60.0       # a short schedule
+  log_every: 10         # log rows for a short run
+  checkpoint_every: 20  # exercises checkpointing
+mesh:
+  resolution: 40        # tiny marching-cubes grid
+fine_sdf:
+  resolution_start: 24  # tiny grids
+  resolution: 32        # tiny grids
+  upsample_at: [15]     # exercises the progressive upsampling
+  iterations: 30        # seconds
+  batch_rays: 256       # small batches
+  net_width: 32         # tiny colour MLPs
+  net_depth: 1          # tiny colour MLPs
+  feature_channels: 4   # tiny feature grid
+  inv_s_start: 60.0     # continue from the tiny coarse schedule
+  inv_s_end: 120.0      # a short schedule
+  log_every: 10         # log rows for a short run
+  checkpoint_every: 20  # exercises checkpointing
+sample_points:
+  points_per_view: 200  # a few hundred mesh samples
+gaussians:
+  iterations: 30        # seconds
+  sh_degree: 1          # small SH
+  sh_increase_every: 10 # exercises the SH schedule
+  densify_from: 5       # exercises densification ...
+  densify_until: 25     # ...
+  densify_every: 5      # ...
+  opacity_reset_every: 20  # ... and the opacity reset
+  max_gaussians: 3000   # small model
+  checkpoint_every: 10  # exercises checkpointing
+  log_every: 5          # log rows for a short run
+expand_poses:
+  n_views: 2            # two novel views
 novel_views: {}
-evaluate: {}
-neusg: {}
+tsdf:
+  voxel_length: 0.01   # coarse voxels for 48 px images
+evaluate:
+  n_samples: 20000      # seconds, not minutes
+neusg:
+  gaussian_phase_every: 15  # two Gaussian phases (mid-run and at the end) of the 30 fine_sdf iterations ...
+  gaussian_phase_steps: 3   # ... of a few Gaussian steps each
+  schedule_ratio: 1.0   # the two above as they are
+  points_per_step: 256  # a few Gaussian centres per SDF step

@@ -78,9 +78,13 @@ SUMMARY_KEYS = ["chamfer", "f1", "precision", "recall", "normal_consistency", "p
 
 
 def summarize(metrics: dict[str, Any]) -> dict[str, Any]:
-    """Flatten metrics.json into the table columns ``SUMMARY_KEYS`` (None where not evaluated)."""
+    """Flatten metrics.json into the table columns ``SUMMARY_KEYS`` (None where not evaluated).
+
+    F-score columns are at 1% of the ground-truth bbox diagonal when that threshold was evaluated, else the first.
+    """
     mesh = metrics.get("mesh") or {}
-    fscore = (mesh.get("fscore") or [{}])[0]
+    scores = mesh.get("fscore") or [{}]
+    fscore = next((e for e in scores if e.get("relative") == 0.01), scores[0])
     images = (metrics.get("images") or {}).get("mean") or {}
     return {
         "chamfer": mesh.get("chamfer"),

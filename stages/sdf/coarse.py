@@ -1,0 +1,121 @@
+"""CoarseSDF: a dense SDF grid (Voxurf coarse stage) trained from a sphere on the training views."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from stages import logger
+from stages.common import InputError, ProgressFn, no_progress
+from stages.scene.model import Scene
+from stages.sdf.bbox import visual_hull
+from stages.sdf.color import ColorModel
+from stages.sdf.config import CoarseSDFConfig
+from stages.sdf.grid import GridGeometry, sphere_sdf
+from stages.sdf.model import SDFModel
+from stages.sdf.rays import PixelPool
+from stages.sdf.train import Trainer
+
+
+@dataclass
+class CoarseSDFResult:
+    """Key figures of a CoarseSDF run (go into the manifest)."""
+
+    iterations: int  # iterations trained
+    grid_shape: list[int]  # SDF grid points per axis
+    voxel_size: float  # grid spacing (normalised units)
+    bbox: list[list[float]]  # [2, 3] grid bounds
+    hull_from_masks: bool  # bbox / occupancy carved from masks (else from camera frustums)
+    n_train_views: int  # views trained on
+    final_loss: float  # total loss, mean of the last log window
+    final_psnr: float  # training-batch PSNR, mean of the last log window
+    test_psnr: Optional[float]  # mean PSNR of the SDF renders of the test views (None without test views)
+    inv_s: float  # final NeuS sharpness
+    samples_per_ray: float  # mean number of evaluated samples per ray
+    rays_per_second: float  # training throughput
+    train_seconds: float  # training wall time
+
+
+def load_train_scene(scene_dir: Path) -> Scene:
+    """Load a prepared scene and check it has training views."""
+    scene = Scene.load(scene_dir)
+    if not scene.train_views:
+        raise InputError(Path(scene_dir) / "scene.json", "no training views")
+    return scene
+
+
+def initial_model(scene: Scene, cfg: CoarseSDFConfig, device: torch.device) -> tuple[SDFModel, bool]:
+    """Sphere SDF inside the visual-hull bbox; points outside the hull are held positive and never sampled.
+
+    Returns the model and whether the hull was carved from masks.
+    """
+    hull = visual_hull(
+        scene.train_views, scene.bbox, cfg.hull_resolution, cfg.bbox_padding, cfg.mask_dilation, scene.root / "scene.json"
+    )
+    geom = GridGeometry.from_bbox(hull.bbox, cfg.resolution)
+    inside = hull.on_grid(geom, device)  # [V]
+    centre = hull.bbox.mean(0)
+    radius = cfg.init_radius * float(np.min(hull.bbox[1] - hull.bbox[0])) / 2
+    sdf = sphere_sdf(geom, centre, radius, device).view(-1)
+    sdf = torch.where(inside, sdf, sdf.clamp(min=geom.voxel_size))
+    torch.manual_seed(cfg.seed)
+    color = ColorModel("feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs).to(device)
+    logger.info("coarse SDF grid %s, voxel %.4f, hull from %s", geom.shape, geom.voxel_size,
+                "masks" if hull.from_masks else "frustums")  # fmt: skip
+    return SDFModel(
+        geom=geom,
+        sdf=sdf[:, None].contiguous(),
+        features=torch.zeros(geom.n_points, cfg.feature_channels, device=device),
+        hull=inside,
+        color=color,
+        inv_s=cfg.inv_s_start,
+    ), hull.from_masks
+
+
+def run_coarse_sdf(
+    scene_dir: Path,
+    cfg: CoarseSDFConfig,
+    out_dir: Path,
+    progress: ProgressFn = no_progress,
+    device: Optional[torch.device] = None,
+) -> CoarseSDFResult:
+    """Train a coarse SDF grid on the training views of a prepared scene.
+
+    Args:
+        scene_dir: prepared scene folder (``scene.json``); masks and normal priors are used when present.
+        cfg: coarse settings.
+        out_dir: existing folder; receives ``sdf.h5``, ``color.pt``, ``log.csv``, ``renders/test/<view>.png``
+            (and ``checkpoint.pt`` while training: a second call on the same folder resumes from it).
+        progress: progress callback.
+        device: torch device (default CPU).
+
+    Returns:
+        The run's key figures.
+    """
+    device = device or torch.device("cpu")
+    out_dir = Path(out_dir)
+    scene = load_train_scene(scene_dir)
+    model, from_masks = initial_model(scene, cfg, device)
+    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
+    trainer = Trainer(model, pool, cfg, scene.background_rgb)
+    trainer.run(out_dir, progress, "coarse SDF")
+    test_psnr = trainer.write_outputs(out_dir, "coarse", scene.test_views)
+    last = trainer.rows[-1]
+    return CoarseSDFResult(
+        iterations=trainer.iteration,
+        grid_shape=list(model.geom.shape),
+        voxel_size=model.geom.voxel_size,
+        bbox=model.geom.bbox.tolist(),
+        hull_from_masks=from_masks,
+        n_train_views=len(scene.train_views),
+        final_loss=last["loss"],
+        final_psnr=last["psnr"],
+        test_psnr=test_psnr,
+        inv_s=model.inv_s,
+        samples_per_ray=trainer.samples_per_ray,
+        rays_per_second=trainer.rays_per_second,
+        train_seconds=trainer.elapsed,
+    )

@@ -1,0 +1,82 @@
+"""Typed configuration of the SDF stages (CoarseSDF, ExtractMesh, FineSDF); defaults = paper settings at full size."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+RgbLoss = Literal["mse", "l1"]
+GradientMode = Literal["central", "trilinear"]
+
+
+@dataclass
+class SDFTrainConfig:
+    """Settings shared by the coarse and the fine SDF trainers (Voxurf-style dense grids, NeuS rendering)."""
+
+    iterations: int = 10000  # training iterations
+    batch_rays: int = 8192  # rays per iteration, drawn at random from all training pixels
+    step_ratio: float = 0.5  # ray-marching step in voxels
+    gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+    feature_channels: int = 12  # channels of the colour feature grid
+    lr_sdf: float = 5e-3  # Adam learning rate of the SDF grid (normalised length units)
+    lr_feature: float = 0.1  # Adam learning rate of the feature grid
+    lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
+    lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
+    inv_s_start: float = 5.0  # NeuS inverse standard deviation s at iteration 0
+    inv_s_end: float = 205.0  # s at the last iteration (linear schedule)
+    rgb_loss: RgbLoss = "mse"  # photometric loss: mse | l1
+    tv_sdf_weight: float = 0.1  # weight of the total-variation gradient on the SDF grid (added to touched voxels)
+    tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+    tv_feature_weight: float = 0.0  # weight of the total-variation gradient on the feature grid
+    eikonal_weight: float = 0.0  # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+    mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)
+    normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
+    fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
+    net_width: int = 128  # hidden width of the colour MLP(s)
+    net_depth: int = 3  # hidden layers of the colour MLP(s)
+    viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
+    weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
+    band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
+    occupancy_every: int = 16  # iterations between refreshes of the near-surface occupancy grid
+    log_every: int = 100  # iterations between log.csv rows
+    checkpoint_every: int = 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+    render_test: bool = True  # render the scene's test views into renders/test/ at the end
+    render_chunk: int = 4096  # rays per chunk when rendering full images
+    seed: int = 0  # random seed (ray batches, jitter, network init)
+
+
+@dataclass
+class CoarseSDFConfig(SDFTrainConfig):
+    """CoarseSDF: a 96^3 SDF grid from a sphere, 10k iterations (Voxurf coarse stage)."""
+
+    resolution: int = 96  # grid resolution: cube root of the number of voxels inside the bounding box
+    hull_resolution: int = 64  # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
+    mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
+    bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
+    init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
+
+
+@dataclass
+class FineSDFConfig(SDFTrainConfig):
+    """FineSDF: 160^3 -> 256^3 grid initialised from a previous SDF, dual colour network (Voxurf fine stage)."""
+
+    iterations: int = 20000  # training iterations
+    resolution_start: int = 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
+    resolution: int = 256  # final grid resolution after progressive upsampling
+    upsample_at: tuple[int, ...] = (15000,)  # iterations at which the grid is upsampled (geometric steps to `resolution`)
+    inv_s_start: float = 200.0  # NeuS s at iteration 0
+    inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
+    lr_sdf: float = 2e-3  # Adam learning rate of the SDF grid
+    tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
+    tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient
+    position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
+    geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
+    extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views
+
+
+@dataclass
+class MeshConfig:
+    """ExtractMesh: marching cubes on the SDF resampled to a grid of its own resolution."""
+
+    resolution: int = 512  # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
+    clean: bool = True  # keep only the largest connected component (by face count)
+    chunk: int = 4194304  # points per chunk of the trilinear resampling

@@ -1,0 +1,141 @@
+"""FineSDF: a higher-resolution SDF grid initialised from a previous one, progressive upsampling, Voxurf's dual
+colour network, trained on the training views plus the extra (3DGS-rendered) views of the cycle."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from stages.common import InputError, ProgressFn, no_progress
+from stages.scene.model import Scene, View
+from stages.sdf.coarse import load_train_scene
+from stages.sdf.color import ColorModel
+from stages.sdf.config import FineSDFConfig, MeshConfig
+from stages.sdf.grid import GridGeometry, resample
+from stages.sdf.io import read_sdf_h5
+from stages.sdf.mesh import MeshResult, run_extract_mesh
+from stages.sdf.model import SDFModel
+from stages.sdf.rays import PixelPool
+from stages.sdf.train import Trainer
+
+
+@dataclass
+class FineSDFResult:
+    """Key figures of a FineSDF run."""
+
+    iterations: int  # iterations trained
+    grid_shape: list[int]  # final SDF grid points per axis
+    voxel_size: float  # final grid spacing
+    n_train_views: int  # original training views
+    n_extra_views: int  # extra views from the novel-view scene folders
+    final_loss: float  # total loss, mean of the last log window
+    final_psnr: float  # training-batch PSNR, mean of the last log window
+    test_psnr: Optional[float]  # mean PSNR of the SDF renders of the test views
+    inv_s: float  # final NeuS sharpness
+    samples_per_ray: float  # mean number of evaluated samples per ray
+    rays_per_second: float  # training throughput
+    train_seconds: float  # training wall time
+    mesh: dict  # MeshResult of the extracted mesh
+
+
+def load_extra_views(dirs: Sequence[Path]) -> list[View]:
+    """The ``extra`` views of each prepared scene folder written by the novel-view stage."""
+    views: list[View] = []
+    for d in dirs:
+        extra = Scene.load(d).split("extra")
+        if not extra:
+            raise InputError(Path(d) / "scene.json", "no views with split 'extra'")
+        views += extra
+    return views
+
+
+def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:
+    """Iteration -> grid resolution of each progressive upsampling (geometric steps from start to final)."""
+    steps = sorted(cfg.upsample_at)
+    ratio = cfg.resolution / cfg.resolution_start
+    return {it: int(round(cfg.resolution_start * ratio ** ((i + 1) / len(steps)))) for i, it in enumerate(steps)}
+
+
+def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> SDFModel:
+    """The initial SDF resampled to ``resolution_start`` over the same bbox; fresh features and colour networks."""
+    vol = read_sdf_h5(init_sdf)
+    start = cfg.resolution_start if cfg.upsample_at else cfg.resolution
+    geom = GridGeometry.from_bbox(vol.geom.bbox, start)
+    sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).reshape(-1, 1)
+    hull = resample(torch.from_numpy(vol.hull.astype(np.float32)).to(device), vol.geom, geom).reshape(-1) > 0
+    torch.manual_seed(cfg.seed)
+    color = ColorModel(
+        "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs
+    ).to(device)
+    return SDFModel(
+        geom=geom,
+        sdf=sdf.contiguous(),
+        features=torch.zeros(geom.n_points, cfg.feature_channels, device=device),
+        hull=hull,
+        color=color,
+        inv_s=cfg.inv_s_start,
+    )
+
+
+def run_fine_sdf(
+    scene_dir: Path,
+    init_sdf: Path,
+    cfg: FineSDFConfig,
+    mesh_cfg: MeshConfig,
+    out_dir: Path,
+    extra_scene_dirs: Sequence[Path] = (),
+    progress: ProgressFn = no_progress,
+    device: Optional[torch.device] = None,
+) -> FineSDFResult:
+    """Refine an SDF on the training views plus extra views, then extract its mesh.
+
+    Args:
+        scene_dir: prepared scene folder (training and test views).
+        init_sdf: ``sdf.h5`` of a CoarseSDF (or a previous FineSDF) run.
+        cfg: fine settings.
+        mesh_cfg: marching-cubes settings of the final mesh.
+        out_dir: existing folder; receives ``sdf.h5``, ``color.pt``, ``log.csv``, ``mesh_raw.ply``, ``mesh.ply``,
+            ``renders/test/<view>.png`` (and ``checkpoint.pt`` while training, for resuming).
+        extra_scene_dirs: prepared scenes whose ``extra`` views (images + optional masks) are trained on with
+            loss weight ``cfg.extra_weight``.
+        progress: progress callback.
+        device: torch device (default CPU).
+    """
+    device = device or torch.device("cpu")
+    out_dir = Path(out_dir)
+    scene = load_train_scene(scene_dir)
+    extra = load_extra_views(extra_scene_dirs)
+    views = scene.train_views + extra
+    weights = [1.0] * len(scene.train_views) + [cfg.extra_weight] * len(extra)
+    model = initial_model(init_sdf, cfg, device)
+    pool = PixelPool(views, weights, device)
+    trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=cfg.geo_rgb_weight)
+    bbox = model.geom.bbox
+    schedule = resolution_schedule(cfg)
+
+    def upsample(it: int) -> None:
+        if it in schedule:
+            trainer.regrid(GridGeometry.from_bbox(bbox, schedule[it]))
+
+    trainer.run(out_dir, lambda f, m: progress(0.95 * f, m), "fine SDF", before_step=upsample)
+    test_psnr = trainer.write_outputs(out_dir, "fine", scene.test_views)
+    mesh: MeshResult = run_extract_mesh(out_dir / "sdf.h5", mesh_cfg, out_dir, lambda f, m: progress(0.95 + 0.05 * f, m))
+    last = trainer.rows[-1]
+    return FineSDFResult(
+        iterations=trainer.iteration,
+        grid_shape=list(model.geom.shape),
+        voxel_size=model.geom.voxel_size,
+        n_train_views=len(scene.train_views),
+        n_extra_views=len(extra),
+        final_loss=last["loss"],
+        final_psnr=last["psnr"],
+        test_psnr=test_psnr,
+        inv_s=model.inv_s,
+        samples_per_ray=trainer.samples_per_ray,
+        rays_per_second=trainer.rays_per_second,
+        train_seconds=trainer.elapsed,
+        mesh=asdict(mesh),
+    )

@@ -1,0 +1,144 @@
+"""SDF rendering: gradients vs finite differences, unbiased sphere depth, regulariser and optimiser identities."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stages.scene.model import View
+from stages.sdf import grid as G
+from stages.sdf.color import ColorModel
+from stages.sdf.model import SDFModel
+from stages.sdf.optim import SparseAdam
+from stages.sdf.render import RenderSettings, composite_weights, render_rays, render_sdf
+from stages.sdf.synthetic import look_at, ray_sphere
+from stages.sdf.train import SparseGather
+
+
+def sphere_model(res: int, radius: float, centre, inv_s: float, dtype=torch.float32, channels: int = 2) -> SDFModel:
+    geom = G.GridGeometry.from_bbox(np.array([[-1.0] * 3, [1.0] * 3]), res)
+    sdf = G.sphere_sdf(geom, np.array(centre), radius).to(dtype).view(-1, 1)
+    torch.manual_seed(0)
+    color = ColorModel("feature", channels, 8, 1, 1).to(dtype)
+    for p in color.parameters():  # non-zero last layer so that every input matters
+        torch.nn.init.normal_(p, std=0.5)
+    return SDFModel(
+        geom=geom,
+        sdf=sdf,
+        features=torch.randn(geom.n_points, channels, dtype=dtype),
+        hull=torch.ones(geom.n_points, dtype=torch.bool),
+        color=color,
+        inv_s=inv_s,
+    )
+
+
+def test_composite_weights_match_cumprod():
+    alpha = torch.rand(3, 7, dtype=torch.float64) * 0.9
+    ray_id = torch.arange(3).repeat_interleave(7)
+    trans = torch.cumprod(torch.cat([torch.ones(3, 1, dtype=alpha.dtype), 1 - alpha[:, :-1]], 1), 1)
+    assert torch.allclose(composite_weights(alpha.view(-1), ray_id, 3), (alpha * trans).view(-1))
+
+
+@pytest.mark.parametrize("gradient", ["central", "trilinear"])
+def test_rendering_gradient_matches_finite_differences(gradient):
+    model = sphere_model(9, 0.45, (0.05, -0.02, 0.03), inv_s=8.0, dtype=torch.float64)
+    model.sdf += 0.02 * torch.randn_like(model.sdf)
+    o = torch.tensor([[2.0, 0.1, 0.05], [0.1, 2.0, -0.1], [-0.05, 0.2, 2.0]], dtype=torch.float64)
+    d = -o / o.norm(dim=-1, keepdim=True)
+    settings = RenderSettings(0.09, torch.tensor([1.0, 0.5, 0.0]), 0.0, False, gradient)
+    coef = {k: torch.randn(3, n, dtype=torch.float64) for k, n in [("rgb", 3), ("normal", 3), ("depth", 1), ("acc", 1)]}
+
+    def loss(out) -> torch.Tensor:
+        return sum((out[k].view(3, -1) * c).sum() for k, c in coef.items())
+
+    gather = SparseGather(model)
+    loss(render_rays(model, o, d, settings, None, gather)).backward()
+    dense = torch.zeros(model.geom.n_points, dtype=torch.float64)
+    dense[gather.sdf_rows] = gather.sdf_leaf.grad[:, 0]
+    feat_dense = torch.zeros_like(model.features)
+    feat_dense[gather.feat_rows] = gather.feat_leaf.grad
+
+    gen = torch.Generator().manual_seed(1)
+    touched = gather.sdf_rows[torch.randperm(len(gather.sdf_rows), generator=gen)[:25]]
+    untouched = torch.randperm(model.geom.n_points, generator=gen)[:5]
+    eps = 1e-6
+    for i in torch.cat([touched, untouched]).tolist():
+        base = model.sdf[i, 0].item()
+        model.sdf[i, 0] = base + eps
+        up = loss(render_rays(model, o, d, settings)).item()
+        model.sdf[i, 0] = base - eps
+        down = loss(render_rays(model, o, d, settings)).item()
+        model.sdf[i, 0] = base
+        fd = (up - down) / (2 * eps)
+        assert abs(fd - dense[i].item()) < 1e-5 * max(1.0, abs(fd)), (i, fd, dense[i].item())
+    for i in gather.feat_rows[:5].tolist():
+        base = model.features[i, 0].item()
+        model.features[i, 0] = base + eps
+        up = loss(render_rays(model, o, d, settings)).item()
+        model.features[i, 0] = base - eps
+        down = loss(render_rays(model, o, d, settings)).item()
+        model.features[i, 0] = base
+        assert abs((up - down) / (2 * eps) - feat_dense[i, 0].item()) < 1e-5
+
+
+def test_sphere_depth_matches_ray_sphere_hit():
+    centre, radius = np.array([0.1, -0.05, 0.0]), 0.5
+    model = sphere_model(64, radius, centre, inv_s=400.0)
+    w = 24
+    K = np.array([[26.0, 0, w / 2], [0, 26.0, w / 2], [0, 0, 1]])
+    view = View("v", K, look_at(np.array([2.2, 1.0, 0.8]), np.zeros(3)), w, w, image=None)  # type: ignore[arg-type]
+    out = render_sdf(model, view, step_ratio=0.5)
+    o, d = view.rays()
+    t = ray_sphere(o.astype(np.float64), d.astype(np.float64), centre, radius)
+    hit = np.isfinite(t)
+    z = t * (d @ view.c2w[:3, 2])
+    inner = hit & (out["acc"] > 0.99)
+    assert inner.sum() > 0.8 * hit.sum()
+    assert np.abs(out["depth"][inner] - z[inner]).max() < model.geom.voxel_size
+    assert out["acc"][~hit].max() < 0.5
+    n_true = (o + d * np.where(hit, t, 0)[..., None] - centre) / radius
+    assert np.median((out["normal"][inner] * n_true[inner]).sum(-1)) > 0.99
+    # camera-frame normals are the world normals rotated by R^T
+    assert np.allclose(out["normal_cam"], out["normal"] @ view.c2w[:3, :3], atol=1e-5)
+
+
+def test_tv_gradient_matches_autograd():
+    geom = G.GridGeometry((0.0, 0.0, 0.0), 0.1, (9, 8, 10))
+    v = torch.randn(geom.n_points, 1, dtype=torch.float64, requires_grad=True)
+    vol = v.view(*geom.shape)
+    w_tv, w_gtv = 0.3, 0.7
+    d = [torch.diff(vol, dim=a) for a in range(3)]
+    e1 = sum((x**2).sum() for x in d)
+    e2 = sum((torch.diff(x, dim=b) ** 2).sum() for x in d for b in range(3))
+    pts = torch.stack(torch.meshgrid(*[torch.arange(2, n - 2) for n in geom.shape], indexing="ij"), -1).view(-1, 3)
+    idx = (pts * torch.tensor(geom.strides)).sum(-1)
+    (w_tv * e1 + w_gtv * e2).backward()
+    grad, _ = G.tv_gradient(v.detach(), geom, idx, w_tv, w_gtv)
+    assert torch.allclose(grad * len(idx) / 2, v.grad[idx] / 2, atol=1e-9)
+
+
+def test_sparse_adam_equals_adam_on_touched_rows():
+    torch.manual_seed(0)
+    table = torch.randn(50, 3)
+    ref = torch.nn.Parameter(table.clone())
+    opt = torch.optim.Adam([ref], lr=0.01, betas=(0.9, 0.99), eps=1e-15)
+    sparse = SparseAdam(table, lr=0.01)
+    rows = torch.arange(50)
+    for _ in range(4):
+        g = torch.randn(50, 3)
+        ref.grad = g.clone()
+        opt.step()
+        sparse.step(rows, g)
+    assert torch.allclose(ref.detach(), table, atol=1e-6)
+    before = table.clone()
+    sparse.step(torch.tensor([3, 7]), torch.ones(2, 3))
+    changed = (table != before).any(-1).nonzero().squeeze(1)
+    assert changed.tolist() == [3, 7]
+
+
+def test_resample_is_exact_for_linear_fields():
+    src = G.GridGeometry.from_bbox(np.array([[-1.0, -0.5, -0.8], [1.0, 0.7, 0.9]]), 12)
+    dst = G.GridGeometry.from_bbox(np.array([[-0.9, -0.4, -0.7], [0.9, 0.6, 0.8]]), 20)
+    lin = lambda p: 0.3 * p[..., 0] - 0.7 * p[..., 1] + 0.2 * p[..., 2] + 0.1  # noqa: E731
+    out = G.resample(lin(src.points()), src, dst)
+    assert torch.allclose(out, lin(dst.points()), atol=1e-5)

@@ -1,0 +1,131 @@
+"""Coarse / fine SDF training on a tiny analytic sphere scene: convergence, resume, extra views, errors."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from stages.common import InputError
+from stages.scene.model import Scene
+from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, run_coarse_sdf, run_extract_mesh
+from stages.sdf import render_sdf, run_fine_sdf
+from stages.sdf.bbox import visual_hull
+from stages.sdf.grid import GridGeometry, sphere_sdf
+from stages.sdf.io import SDFVolume, read_sdf_h5, write_sdf_h5
+from stages.sdf.synthetic import write_sphere_scene
+
+CENTRE, RADIUS = np.array([0.05, -0.03, 0.02]), 0.5
+SMALL = dict(batch_rays=256, net_width=32, net_depth=2, viewdir_freqs=2, feature_channels=4, log_every=10)
+
+
+def coarse_cfg(**kw) -> CoarseSDFConfig:
+    return CoarseSDFConfig(**{**SMALL, "resolution": 32, "hull_resolution": 32, "inv_s_end": 100.0, **kw})
+
+
+def read_log(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: a single thread avoids OpenMP overhead on a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    return write_sphere_scene(tmp_path_factory.mktemp("sphere"), n_train=6, n_test=2, resolution=32, with_normals=True)
+
+
+def test_visual_hull_contains_the_sphere(scene_dir):
+    scene = Scene.load(scene_dir)
+    hull = visual_hull(scene.train_views, scene.bbox, 32, 0.05, 1, "scene.json")
+    assert hull.from_masks
+    assert (hull.bbox[0] < CENTRE - RADIUS).all() and (hull.bbox[1] > CENTRE + RADIUS).all()
+    assert (hull.bbox[1] - hull.bbox[0] < 2 * RADIUS * 1.8).all()  # carved well inside the scene box
+
+
+def test_coarse_training_converges_to_the_sphere(scene_dir, tmp_path):
+    out = tmp_path / "coarse"
+    out.mkdir()
+    torch.manual_seed(0)
+    res = run_coarse_sdf(scene_dir, coarse_cfg(iterations=250, normal_weight=0.05), out)
+    log = read_log(out / "log.csv")
+    assert float(log[-1]["loss"]) < 0.5 * float(log[0]["loss"])
+    assert res.final_psnr > 20 and res.test_psnr is not None and res.test_psnr > 18
+    assert float(log[-1]["normal"]) > 0  # the normal prior was used
+    assert {p.name for p in (out / "renders" / "test").iterdir()} == {"test006.png", "test007.png"}
+    assert not (out / "checkpoint.pt").exists()
+    vol = read_sdf_h5(out / "sdf.h5")
+    assert vol.stage == "coarse" and vol.config["iterations"] == 250 and vol.features.shape[-1] == 4
+
+    mesh_dir = tmp_path / "mesh"
+    mesh_dir.mkdir()
+    m = run_extract_mesh(out / "sdf.h5", MeshConfig(resolution=48), mesh_dir)
+    assert m.watertight
+    r = np.linalg.norm(trimesh.load(mesh_dir / "mesh.ply").vertices - CENTRE, axis=1)
+    assert abs(np.median(r) - RADIUS) < 0.08 and np.percentile(np.abs(r - RADIUS), 90) < 0.12
+
+    model = load_model(out / "sdf.h5", out / "color.pt")
+    view = Scene.load(scene_dir).test_views[0]
+    img = render_sdf(model, view, np.ones(3))
+    assert img["rgb"].shape == (32, 32, 3) and (img["acc"] > 0.5).sum() > 50
+
+
+def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path):
+    cfg = coarse_cfg(iterations=40, checkpoint_every=20, render_test=False, resolution=20, hull_resolution=20)
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    run_coarse_sdf(scene_dir, cfg, ref)
+
+    class Stop(Exception):
+        pass
+
+    def stop_late(fraction: float, message: str) -> None:
+        if fraction >= 0.75:
+            raise Stop(message)
+
+    out = tmp_path / "resumed"
+    out.mkdir()
+    with pytest.raises(Stop):
+        run_coarse_sdf(scene_dir, cfg, out, progress=stop_late)
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["iteration"] == 20
+    run_coarse_sdf(scene_dir, cfg, out)
+    assert [int(r["iteration"]) for r in read_log(out / "log.csv")] == [10, 20, 30, 40]
+    assert np.allclose(read_sdf_h5(out / "sdf.h5").sdf, read_sdf_h5(ref / "sdf.h5").sdf, atol=1e-5)
+
+
+def test_fine_stage_consumes_extra_views(scene_dir, tmp_path):
+    geom = GridGeometry.from_bbox(np.stack([CENTRE - 0.8, CENTRE + 0.8]), 20)
+    init = tmp_path / "init.h5"
+    write_sdf_h5(init, SDFVolume(geom, sphere_sdf(geom, CENTRE, 0.55).numpy()), "coarse", {})
+    extra = write_sphere_scene(tmp_path / "novel", n_train=3, n_test=0, resolution=24, split="extra", seed=3)
+    cfg = FineSDFConfig(**SMALL, iterations=30, resolution_start=20, resolution=28, upsample_at=(15,),
+                        inv_s_start=60.0, inv_s_end=120.0, extra_weight=0.5)  # fmt: skip
+    out = tmp_path / "fine"
+    out.mkdir()
+    res = run_fine_sdf(scene_dir, init, cfg, MeshConfig(resolution=32), out, extra_scene_dirs=[extra])
+    assert res.n_extra_views == 3 and res.n_train_views == 6 and res.iterations == 30
+    assert max(res.grid_shape) > max(geom.shape)  # upsampled
+    for name in ("sdf.h5", "color.pt", "log.csv", "mesh.ply", "mesh_raw.ply"):
+        assert (out / name).exists(), name
+    assert res.mesh["watertight"] and len(list((out / "renders" / "test").glob("*.png"))) == 2
+    assert read_sdf_h5(out / "sdf.h5").stage == "fine"
+    model = load_model(out / "sdf.h5", out / "color.pt")
+    assert model.color.kind == "dual"
+
+    with pytest.raises(InputError, match="split 'extra'"):
+        run_fine_sdf(scene_dir, init, cfg, MeshConfig(resolution=32), tmp_path, extra_scene_dirs=[scene_dir])
+
+
+def test_scene_without_training_views_raises(tmp_path):
+    root = write_sphere_scene(tmp_path / "s", n_train=2, n_test=1, resolution=16, split="extra")
+    with pytest.raises(InputError, match="no training views"):
+        run_coarse_sdf(root, coarse_cfg(iterations=1), tmp_path)
