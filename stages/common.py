@@ -1,6 +1,7 @@
 """Small utilities shared by every stage: progress reporting, devices, input errors."""
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, fields, is_dataclass
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, TypeVar
 
@@ -46,7 +47,9 @@ def track(
         every: callback period in items.
         postfix: optional function returning a short string (e.g. current loss) for the message.
     """
-    bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=1.0)
+    # In a log file (no TTY) a bar line every second would flood it: update every 30 s there.
+    interval = 1.0 if sys.stderr.isatty() else 30.0
+    bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=interval)
     for i, item in enumerate(bar):
         yield item
         if progress is not None and ((i + 1) % every == 0 or i + 1 == total):

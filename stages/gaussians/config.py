@@ -1,0 +1,64 @@
+"""Typed configuration of the 3DGS stages: SamplePoints, TrainGaussians, RenderNovelViews.
+
+Defaults are the paper settings at full size (SurfaceSplat: ~5k mesh samples per view, 3DGS 7k iterations with
+graphdeco's learning rates, densification from 500 every 100, opacity reset at 3k).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+InitMode = Literal["colmap", "mesh", "mesh+colmap"]
+Backend = Literal["auto", "torch", "reference", "gsplat"]
+
+
+@dataclass
+class SamplePointsConfig:
+    """SamplePoints: surface points from mesh depth in every training view (+ sparse background points)."""
+
+    init: InitMode = "mesh+colmap"  # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
+    points_per_view: int = 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)
+    use_mask: bool = True  # keep only depth pixels inside the view's object mask when it has one
+    background_margin: float = 0.02  # sparse points count as background when farther than this from the mesh
+    n_random: int = 10000  # random points inside the bbox when init=colmap finds no sparse points
+    seed: int = 0  # random seed of the pixel / random-point sampling
+
+
+@dataclass
+class GaussiansConfig:
+    """TrainGaussians: the standard 3DGS optimisation (graphdeco schedule, learning rates and densification)."""
+
+    iterations: int = 7000  # optimisation steps, one training view each
+    sh_degree: int = 3  # maximum spherical-harmonics degree
+    sh_increase_every: int = 1000  # raise the active SH degree by one every this many steps
+    init_opacity: float = 0.1  # opacity of freshly initialised Gaussians
+    position_lr_init: float = 1.6e-4  # position learning rate at step 0 (times the scene extent)
+    position_lr_final: float = 1.6e-6  # position learning rate at the last step (times the scene extent)
+    feature_lr: float = 2.5e-3  # learning rate of the SH DC colour (higher orders use feature_lr / 20)
+    opacity_lr: float = 0.05  # learning rate of the opacity logits
+    scaling_lr: float = 5e-3  # learning rate of the log scales
+    rotation_lr: float = 1e-3  # learning rate of the raw quaternions
+    lambda_dssim: float = 0.2  # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
+    densify_from: int = 500  # first step of densification
+    densify_until: int = 3500  # last step of densification (about half of the iterations)
+    densify_every: int = 100  # densify / prune period in steps
+    densify_grad_threshold: float = 2e-4  # mean NDC-space gradient norm above which a Gaussian is cloned or split
+    percent_dense: float = 0.01  # clone if max scale <= percent_dense * extent, else split
+    opacity_reset_every: int = 3000  # reset opacities to min(o, 0.01) with this period (0 = never)
+    min_opacity: float = 0.005  # prune Gaussians more transparent than this
+    max_screen_size: float = 0.0  # after the first reset, prune Gaussians with a screen radius above this (px; 0 = off)
+    max_world_size: float = 0.1  # after the first opacity reset, prune Gaussians larger than this times the extent
+    max_gaussians: int = 0  # stop cloning/splitting once the model holds this many Gaussians (0 = no cap)
+    backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
+    checkpoint_every: int = 1000  # write checkpoint.pt every this many steps
+    log_every: int = 50  # append a row to log.csv every this many steps
+    seed: int = 0  # random seed
+
+
+@dataclass
+class NovelViewsConfig:
+    """RenderNovelViews: render the expanded poses with the trained Gaussians into an extra-view scene folder."""
+
+    alpha_threshold: float = 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
+    write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
+    backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat

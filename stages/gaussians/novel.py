@@ -1,0 +1,194 @@
+"""Rendering trained Gaussians: a reusable ``render_gaussians`` and the RenderNovelViews stage, which writes the
+renders of the expanded poses as a prepared scene of ``extra`` views (FineSDF reads it like any scene)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Iterator, Optional, Union
+
+import cv2
+import numpy as np
+import torch
+
+from stages import logger
+from stages.common import InputError, ProgressFn, no_progress, track
+from stages.gaussians.config import NovelViewsConfig
+from stages.gaussians.model import GaussianModel
+from stages.gaussians.ply import read_ply
+from stages.gaussians.rasterize import RenderOutput, rasterize
+from stages.poses import read_cameras, write_cameras
+from stages.scene.model import Scene, View
+
+
+@dataclass
+class NovelViewsResult:
+    """Key figures of RenderNovelViews."""
+
+    n_views: int  # rendered views
+    mean_alpha: float  # mean rendered opacity over all pixels
+    mean_mask_fraction: float  # mean fraction of pixels with alpha above the threshold
+    wall_time_s: float  # seconds spent rendering
+
+
+@dataclass
+class RenderedView:
+    """Numpy render of one view."""
+
+    view: View
+    rgb: np.ndarray  # [H, W, 3] float32 in [0, 1], composited over the background
+    alpha: np.ndarray  # [H, W] float32 accumulated opacity
+    depth: np.ndarray  # [H, W] float32 expected depth (z), 0 where alpha < 1e-3
+
+
+def resolve_backend(name: str, device: torch.device) -> str:
+    """Rasterizer backend for ``name``: ``auto`` = gsplat on CUDA when it is installed, else the PyTorch one."""
+    if name != "auto":
+        return name
+    if device.type == "cuda":
+        try:
+            import gsplat  # noqa: F401
+
+            return "gsplat"
+        except ImportError:
+            pass
+    return "torch"
+
+
+def view_camera(view: View, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """World-to-camera [4, 4] and intrinsics [3, 3] of ``view`` as float32 tensors on ``device``."""
+    viewmat = torch.from_numpy(np.linalg.inv(view.c2w)).float().to(device)
+    K = torch.from_numpy(np.asarray(view.K)).float().to(device)
+    return viewmat, K
+
+
+def render_view(
+    model: GaussianModel,
+    view: View,
+    background: torch.Tensor,  # [3]
+    sh_degree: Optional[int] = None,
+    backend: str = "torch",
+) -> RenderOutput:
+    """Rasterize ``model`` (differentiably) into ``view``; ``sh_degree`` defaults to the model's maximum."""
+    viewmat, K = view_camera(view, model.means.device)
+    return rasterize(
+        model.means,
+        model.quats,
+        model.scales,
+        model.opacities,
+        model.sh,
+        model.max_sh_degree if sh_degree is None else sh_degree,
+        viewmat,
+        K,
+        view.width,
+        view.height,
+        background=background,
+        backend=backend,
+    )
+
+
+def load_gaussians(gaussians: Union[Path, GaussianModel], device: torch.device) -> GaussianModel:
+    """A model from a PLY path (or the model itself), on ``device``."""
+    model = read_ply(Path(gaussians)) if not isinstance(gaussians, GaussianModel) else gaussians
+    return model.to(device)
+
+
+@torch.no_grad()
+def render_gaussians(
+    gaussians: Union[Path, GaussianModel],
+    views: list[View],
+    background: np.ndarray,  # [3]
+    device: Optional[torch.device] = None,
+    backend: str = "torch",
+) -> Iterator[RenderedView]:
+    """Render Gaussians (a 3DGS PLY or a model) into each of ``views``, yielding numpy RGB, alpha and depth.
+
+    Args:
+        gaussians: path of a standard 3DGS PLY, or a :class:`GaussianModel`.
+        views: cameras to render (only K, c2w, width, height are used).
+        background: background colour in [0, 1].
+        device: torch device (CPU when None).
+        backend: rasterizer backend.
+    """
+    device = device or torch.device("cpu")
+    model = load_gaussians(gaussians, device)
+    bg = torch.as_tensor(np.asarray(background), dtype=torch.float32, device=device)
+    for view in views:
+        out = render_view(model, view, bg, backend=backend)
+        alpha = out.alpha.clamp(0, 1)
+        depth = torch.where(alpha > 1e-3, out.depth / alpha.clamp(min=1e-3), torch.zeros_like(alpha))
+        yield RenderedView(
+            view=view,
+            rgb=out.rgb.clamp(0, 1).cpu().numpy(),
+            alpha=alpha.cpu().numpy(),
+            depth=depth.cpu().numpy(),
+        )
+
+
+def write_rgb(path: Path, rgb: np.ndarray) -> None:
+    """Write [H, W, 3] float RGB in [0, 1] as an 8-bit PNG."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def write_gray(path: Path, values: np.ndarray) -> None:
+    """Write [H, W] float values in [0, 1] as an 8-bit grey PNG."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
+
+
+def run_render_novel_views(
+    gaussians: Path,
+    cameras: Path,
+    scene_dir: Path,
+    cfg: NovelViewsConfig,
+    out_dir: Path,
+    progress: ProgressFn = no_progress,
+    device: Optional[torch.device] = None,
+) -> NovelViewsResult:
+    """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
+
+    Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, if enabled),
+    ``cameras.json`` and ``scene.json`` (bbox, to_world and background copied from the source scene).
+    """
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    source = Scene.load(Path(scene_dir))
+    views = read_cameras(Path(cameras))
+    if not views:
+        raise InputError(cameras, "no cameras to render")
+    device = device or torch.device("cpu")
+    backend = resolve_backend(cfg.backend, device)
+    renders = render_gaussians(gaussians, views, source.background_rgb, device=device, backend=backend)
+    out_views, alphas, fractions = [], [], []
+    for r in track(renders, total=len(views), desc="render novel views", progress=progress):
+        name = r.view.name
+        write_rgb(out_dir / "images" / f"{name}.png", r.rgb)
+        write_gray(out_dir / "alpha" / f"{name}.png", r.alpha)
+        mask_path = None
+        mask = r.alpha > cfg.alpha_threshold
+        if cfg.write_masks:
+            mask_path = out_dir / "masks" / f"{name}.png"
+            write_gray(mask_path, mask.astype(np.float32))
+        alphas.append(float(r.alpha.mean()))
+        fractions.append(float(mask.mean()))
+        out_views.append(replace(r.view, image=out_dir / "images" / f"{name}.png", mask=mask_path, split="extra"))
+    write_cameras(out_dir / "cameras.json", out_views)
+    Scene(
+        name=source.name,
+        root=out_dir,
+        views=out_views,
+        bbox=source.bbox,
+        to_world=source.to_world,
+        background=source.background,
+        source=str(Path(gaussians)),
+        format="novel_views",
+    ).save(out_dir)
+    logger.info("rendered %d novel views, mean alpha %.3f", len(out_views), np.mean(alphas))
+    return NovelViewsResult(
+        n_views=len(out_views),
+        mean_alpha=float(np.mean(alphas)),
+        mean_mask_fraction=float(np.mean(fractions)),
+        wall_time_s=round(time.time() - t0, 2),
+    )

@@ -1,0 +1,115 @@
+"""ExpandPoses: the spline passes through the training poses, new poses lie between them, rotations are proper,
+perturbed poses look at the centre, degenerate inputs are handled."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stages.poses import (
+    ExpandPosesConfig,
+    PoseSpline,
+    look_at,
+    read_cameras,
+    ring_order,
+    run_expand_poses,
+    unique_poses,
+)
+from stages.scene.model import Scene, View
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def ring_scene(root: Path, azimuths_deg, duplicate_first: bool = False) -> Scene:
+    root.mkdir(parents=True, exist_ok=True)
+    views = []
+    for i, az in enumerate(np.radians(azimuths_deg)):
+        pos = np.array([3 * np.cos(az), 3 * np.sin(az), 1.0 + 0.2 * np.sin(3 * az)])
+        K = np.array([[50.0 + i, 0, 32], [0, 50.0 + i, 32], [0, 0, 1]])
+        views.append(View(f"{i:03d}", K, look_at(pos, np.zeros(3), UP), 64, 64, root / f"{i:03d}.png"))
+    if duplicate_first:
+        views.append(View("dup", views[0].K, views[0].c2w.copy(), 64, 64, root / "dup.png"))
+    scene = Scene("ring", root, views, np.array([[-0.5] * 3, [0.5] * 3]))
+    scene.save()
+    return scene
+
+
+def expand(tmp_path: Path, scene: Scene, **kw):
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    res = run_expand_poses(scene.root, ExpandPosesConfig(**kw), out)
+    return res, read_cameras(out / "cameras.json")
+
+
+def assert_proper_rotations(c2ws: np.ndarray) -> None:
+    R = c2ws[:, :3, :3]
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_spline_passes_through_knots(closed):
+    az = np.radians(np.arange(0, 360, 45) if closed else np.arange(0, 150, 30))
+    c2ws = np.stack([look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 0.5]), np.zeros(3), UP) for a in az])
+    spline = PoseSpline(c2ws, closed=closed, length_scale=3.0)
+    at_knots = spline(spline.knots)
+    expected = np.concatenate([c2ws, c2ws[:1]]) if closed else c2ws
+    np.testing.assert_allclose(at_knots, expected, atol=1e-9)
+    t = spline.between_knots(13)
+    assert len(t) == 13 and np.all(np.abs(t[:, None] - spline.knots[None]) > 1e-6)
+    assert_proper_rotations(spline(t))
+
+
+def test_ring_order_detects_closed_and_open_paths():
+    az = np.radians([180, 0, 90, 270, 45, 135, 315, 225])
+    pos = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1) * 3
+    order, closed = ring_order(pos, np.zeros(3), UP, 90.0)
+    steps = np.round(np.diff(np.degrees(az[order]), append=np.degrees(az[order[0]])) % 360)
+    assert closed and sorted(order) == list(range(8)) and len(set(steps)) == 1 and steps[0] in (45, 315)
+    order, closed = ring_order(pos[[1, 2, 4]], np.zeros(3), UP, 90.0)  # 0, 45, 90 degrees: an open arc
+    assert not closed and list(order) == [0, 2, 1]
+
+
+def test_spline_stage_on_closed_ring(tmp_path):
+    scene = ring_scene(tmp_path / "scene", np.arange(0, 360, 36), duplicate_first=True)
+    res, cams = expand(tmp_path, scene, n_views=10)
+    assert res.mode == "spline" and res.closed and res.n_source_views == 10 and len(cams) == 10
+    c2ws = np.stack([c.c2w for c in cams])
+    assert_proper_rotations(c2ws)
+    train = np.stack([v.center for v in scene.train_views])
+    d = np.linalg.norm(c2ws[:, None, :3, 3] - train[None], axis=-1)
+    assert d.min() > 0.5  # strictly between the originals: one in the middle of every 36-degree gap
+    az = np.sort(np.degrees(np.arctan2(c2ws[:, 1, 3], c2ws[:, 0, 3])) % 360)
+    np.testing.assert_allclose(az, np.arange(18, 360, 36), atol=1.0)
+    for c in cams:  # intrinsics of the nearest training view
+        nearest = scene.train_views[int(np.argmin(np.linalg.norm(train - c.center, axis=1)))]
+        np.testing.assert_array_equal(c.K, nearest.K)
+        assert (c.width, c.height) == (64, 64)
+
+
+def test_spline_look_at_orientation(tmp_path):
+    scene = ring_scene(tmp_path / "scene", [0, 30, 60, 90])
+    res, cams = expand(tmp_path, scene, n_views=5, spline_orientation="look_at")
+    assert not res.closed and len(cams) == 5
+    for c in cams:
+        forward = c.c2w[:3, 2]
+        np.testing.assert_allclose(forward, -c.center / np.linalg.norm(c.center), atol=1e-9)
+
+
+def test_perturb_looks_at_centre(tmp_path):
+    scene = ring_scene(tmp_path / "scene", [0, 90, 180])
+    res, cams = expand(tmp_path, scene, mode="perturb", n_views=7, perturb_sigma=0.2)
+    assert res.mode == "perturb" and len(cams) == 7
+    c2ws = np.stack([c.c2w for c in cams])
+    assert_proper_rotations(c2ws)
+    for c in cams:
+        to_centre = -c.center / np.linalg.norm(c.center)
+        np.testing.assert_allclose(c.c2w[:3, 2], to_centre, atol=1e-9)
+        assert c.c2w[:3, 1] @ UP < 0  # image y (down) points against the world up
+    assert res.mean_nearest_distance > 0.05
+
+
+def test_single_view_falls_back_to_perturbation(tmp_path):
+    scene = ring_scene(tmp_path / "scene", [10], duplicate_first=True)
+    assert len(unique_poses(np.stack([v.c2w for v in scene.views]))) == 1
+    res, cams = expand(tmp_path, scene, n_views=3)
+    assert res.mode == "perturb" and res.n_source_views == 1 and len(cams) == 3
