@@ -44,7 +44,8 @@ class StageFolder:
 
     @property
     def lock_path(self) -> Path:
-        return self.root.with_name(self.root.name + ".lock")
+        """<workdir>/<scene>/.locks/<stage>.<signature>: kept out of the stage folders."""
+        return self.root.parent.parent / ".locks" / f"{self.root.parent.name}.{self.root.name}"
 
     def is_complete(self) -> bool:
         return self.manifest.exists()

@@ -111,7 +111,11 @@ def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    for name in ("pipeline", "stages"):  # Luigi configures its own 'luigi-interface' logger
+        logging.getLogger(name).addHandler(handler)
+        logging.getLogger(name).setLevel(logging.INFO)
     args = build_parser().parse_args(argv)
     try:
         if args.command == "batch":

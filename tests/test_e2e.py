@@ -49,8 +49,9 @@ def test_identical_rerun_is_fast_and_does_nothing(one_cycle: Path) -> None:
     res = cli(one_cycle, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
     elapsed = time.time() - start
     assert stage_folders(one_cycle) == before
-    assert "ran successfully" not in res.stdout  # Luigi's summary lists nothing as run
-    assert "complete" in res.stdout
+    log = res.stdout + res.stderr
+    assert "ran successfully" not in log  # Luigi's summary lists nothing as run
+    assert "complete ones were encountered" in log
     assert elapsed < 10  # the 3 s is measured in bench/pipeline.py; this guards against doing work
 
 
