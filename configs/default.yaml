@@ -3,6 +3,7 @@
 # Each section is read by one stage as a typed dataclass; a stage's cache signature covers only its sections.
 
 device: auto            # auto | cpu | cuda | cuda:N — where torch stages run (not part of any signature)
+threads: 0              # torch CPU threads per stage process; 0 = torch's default (not part of any signature)
 
 scene:                  # PrepareScene: loading and normalising the source scene (stages/scene/config.py)
   format: auto          # auto | dtu | blender | ingp | colmap — source layout; auto detects it
@@ -56,9 +57,11 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  diffuse_shortcut: false  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
@@ -96,9 +99,11 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  diffuse_shortcut: false  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
@@ -113,6 +118,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   position_freqs: 6      # positional-encoding frequencies of the position for the first (geometry) colour net
   geo_rgb_weight: 1.0    # weight of the RGB loss on the first colour net's output (the second gets 1)
   extra_weight: 1.0      # loss weight of the rays of the extra (3DGS-rendered) views
+  carry_over: true       # start from the previous stage's feature grid and colour nets (where shapes match)
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
   init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
   points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)

@@ -155,6 +155,11 @@ class StageTask(PipelineTask):
         """Compute the stage in this process (the local backend, or a cluster job on its compute node)."""
         folder = self.folder
         out_dir = folder.begin()
+        threads = int(self.cfg.get("threads") or 0)
+        if threads > 0:
+            import torch
+
+            torch.set_num_threads(threads)
         logger.info("%s: running in %s", type(self).__name__, out_dir)
         start = time.time()
         try:

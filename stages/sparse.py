@@ -163,7 +163,7 @@ def epipolar_distance(points: torch.Tensor, lines: torch.Tensor) -> torch.Tensor
 
 def epipolar_matches(
     xy_a: torch.Tensor,  # [Na, 2] keypoints of image a (pixels)
-    desc_a: torch.Tensor,  # [Na, D] unit descriptors
+    desc_a: torch.Tensor,  # [Na, D] raw (integer-valued) SIFT descriptors, float64
     xy_b: torch.Tensor,  # [Nb, 2]
     desc_b: torch.Tensor,  # [Nb, D]
     F: torch.Tensor,  # [3, 3] x_b^T F x_a = 0
@@ -184,6 +184,8 @@ def epipolar_matches(
         return torch.zeros((0, 2), dtype=torch.long)
     ha = torch.cat([xy_a, torch.ones_like(xy_a[:, :1])], 1)  # [Na, 3]
     hb = torch.cat([xy_b, torch.ones_like(xy_b[:, :1])], 1)  # [Nb, 3]
+    norm_a = desc_a.square().sum(1).sqrt_().clamp_min_(1e-12)  # [Na] exact: integer sums of squares
+    norm_b = desc_b.square().sum(1).sqrt_().clamp_min_(1e-12)  # [Nb]
     lines_b = ha @ F.T  # [Na, 3] epipolar line in b of each keypoint of a
     lines_a = hb @ F  # [Nb, 3] epipolar line in a of each keypoint of b
     lines_b = lines_b / lines_b[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)
@@ -194,7 +196,8 @@ def epipolar_matches(
     col_partner = torch.full((nb,), -1, dtype=torch.long, device=desc_a.device)  # [Nb]
     for start in range(0, na, chunk):
         part = slice(start, start + chunk)
-        sim = desc_a[part] @ desc_b.T  # [C, Nb]
+        # Integer dot products are exact in float64, so matches do not depend on the thread count / BLAS order.
+        sim = (desc_a[part] @ desc_b.T) / (norm_a[part, None] * norm_b[None, :])  # [C, Nb] cosine similarity
         sim.masked_fill_((lines_b[part] @ hb.T).abs_() >= cfg.max_epipolar_error, -2.0)  # -2: out of the band
         if nb == 1:
             sim = torch.cat([sim, torch.full_like(sim, -2.0)], 1)
@@ -223,12 +226,12 @@ def match_epipolar(
         features = {}
         for i in order:
             image_id = ids[names[i]]
-            desc = torch.from_numpy(db.read_descriptors(image_id).data.astype(np.float32)).to(device)
-            xy = torch.from_numpy(db.read_keypoints(image_id)[:, :2].astype(np.float32)).to(device)
-            features[i] = (xy, torch.nn.functional.normalize(desc, dim=1))
+            desc = torch.from_numpy(db.read_descriptors(image_id).data.astype(np.float64)).to(device)
+            xy = torch.from_numpy(db.read_keypoints(image_id)[:, :2].astype(np.float64)).to(device)
+            features[i] = (xy, desc)
         for a, b in track(pairs, len(pairs), "epipolar matching", lambda f, m: progress(0.2 + 0.5 * f, m)):
             F = fundamental_matrix(views[a], views[b])
-            F_t = torch.from_numpy(F.astype(np.float32)).to(device)
+            F_t = torch.from_numpy(F.astype(np.float64)).to(device)
             matches = epipolar_matches(*features[a], *features[b], F_t, cfg).numpy().astype(np.uint32)
             id_a, id_b = ids[names[a]], ids[names[b]]
             db.write_matches(id_a, id_b, matches)
