@@ -78,3 +78,28 @@ def test_bad_scene_fails_with_file_named(tmp_path: Path) -> None:
     assert res.returncode != 0
     assert str(scene) in res.stdout + res.stderr
     assert not list((tmp_path / "w").glob("scene/PrepareScene/*"))
+
+
+def test_killed_cycle_resumes_without_redoing_finished_stages(tmp_path: Path) -> None:
+    """SIGKILL the tiny cycle inside a stage; the rerun keeps every finished stage and completes the rest."""
+    import os
+    import signal
+
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", "SurfaceSplatCycle", "--scene", "demo", "--config",
+           "configs/tiny.yaml", "--workdir", str(tmp_path)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(tmp_path.glob("demo/TrainGaussians/*.partial")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = {p: p.stat().st_mtime_ns for p in tmp_path.glob("demo/*/*/manifest.json")}
+    assert finished, "nothing finished before the kill"
+    assert list(tmp_path.glob("demo/TrainGaussians/*.partial"))  # killed mid-stage: only a partial folder
+    assert not list(tmp_path.glob("demo/TrainGaussians/*/manifest.json"))
+    cli(tmp_path, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
+    assert (tmp_path / "demo" / "result" / "mesh.ply").exists()
+    assert not list(tmp_path.glob("demo/*/*.partial"))
+    for manifest, mtime in finished.items():  # stages done before the kill were not redone
+        assert manifest.stat().st_mtime_ns == mtime, manifest
