@@ -106,29 +106,49 @@ def image_names(views: list[View]) -> tuple[Path, list[str]]:
     return root, [Path(v.image).resolve().relative_to(root).as_posix() for v in views]
 
 
-def extract_features(
-    database: Path, image_root: Path, names: list[str], views: list[View], cfg: SparseConfig, device: pycolmap.Device
-) -> dict[str, int]:
-    """SIFT extraction into ``database``, with the known PINHOLE intrinsics written over COLMAP's guesses.
+def register_images(database: Path, names: list[str], views: list[View]) -> dict[str, int]:
+    """Write the known PINHOLE cameras, trivial rigs/frames and the images into ``database``, ids 1..N in view order.
+
+    COLMAP's extractor would otherwise number the images in the order its threads finish them, which makes the
+    matching (pairs with id1 < id2) and the triangulation order depend on the machine's thread scheduling.
 
     Returns:
         database image id of every image name.
     """
+    ids = {}
+    with pycolmap.Database.open(database) as db:
+        for k, (name, view) in enumerate(zip(names, views), start=1):
+            camera = pinhole_camera(view, k)
+            db.write_camera(camera, use_camera_id=True)
+            rig = pycolmap.Rig()
+            rig.add_ref_sensor(camera.sensor_id)
+            rig_id = db.write_rig(rig)
+            image = pycolmap.Image(name=name, camera_id=k, image_id=k)
+            ids[name] = db.write_image(image, use_image_id=True)
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(image.data_id)
+            db.write_frame(frame)
+    return ids
+
+
+def extract_features(
+    database: Path, image_root: Path, names: list[str], views: list[View], cfg: SparseConfig, device: pycolmap.Device
+) -> dict[str, int]:
+    """SIFT extraction into ``database`` for the images (with their known cameras) registered by ``register_images``.
+
+    Returns:
+        database image id of every image name.
+    """
+    ids = register_images(database, names, views)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = cfg.max_image_size
     extraction.sift.max_num_features = cfg.max_num_features
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    pycolmap.extract_features(
-        database, image_root, image_names=names, camera_mode=pycolmap.CameraMode.PER_IMAGE,
-        reader_options=reader, extraction_options=extraction, device=device,
-    )
+    pycolmap.extract_features(database, image_root, image_names=names, extraction_options=extraction, device=device)
     with pycolmap.Database.open(database) as db:
-        ids = {im.name: im.image_id for im in db.read_all_images()}
         for name, view in zip(names, views):
-            if name not in ids:
-                raise InputError(view.image, "unreadable image (COLMAP could not read it)")
-            db.update_camera(pinhole_camera(view, db.read_image(ids[name]).camera_id))
+            if not db.exists_keypoints(ids[name]):
+                raise InputError(view.image, "unreadable image, or not of the view's size (COLMAP read no features)")
     return ids
 
 
