@@ -51,6 +51,7 @@ expand_poses:
 novel_views: {}
 tsdf:
   voxel_length: 0.01   # coarse voxels for 48 px images
+  alpha_threshold: 0.2  # 30 iterations of 3DGS leave the object semi-transparent
 evaluate:
   n_samples: 20000      # seconds, not minutes
 neusg:

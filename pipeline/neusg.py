@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import StageTask
-from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians
+from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians, joint_sdf
 from stages.common import ProgressFn
 
 # Ablation rows (label, method, cycle, extra overrides): the paper's guidance ablation and SurfaceSplat + NeuSG.
@@ -33,16 +33,4 @@ class NeuSG(SceneStage):
         }
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        from stages.neusg.run import run_joint_sdf
-
-        return run_joint_sdf(
-            self.scene_dir,
-            self.inp("init") / "sdf.h5",
-            self.inp("gaussians") / "gaussians.ply",
-            self.typed("neusg"),
-            self.typed("fine_sdf"),
-            self.typed("mesh"),
-            out_dir,
-            progress=progress,
-            device=self.device,
-        )
+        return joint_sdf(self, self.inp("init"), self.inp("gaussians"), out_dir, progress, extra=[])

@@ -202,20 +202,7 @@ class FineSDF(CycleStage):
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         extra = [self.inp("novel")] if self.novel_views else []
         if self.joint:
-            from stages.neusg.run import run_joint_sdf
-
-            return run_joint_sdf(
-                self.scene_dir,
-                self.inp("init") / "sdf.h5",
-                self.inp("gaussians") / "gaussians.ply",
-                self.typed("neusg"),
-                self.typed("fine_sdf"),
-                self.typed("mesh"),
-                out_dir,
-                extra_scene_dirs=extra,
-                progress=progress,
-                device=self.device,
-            )
+            return joint_sdf(self, self.inp("init"), self.inp("gaussians"), out_dir, progress, extra)
         from stages.sdf.fine import run_fine_sdf
 
         return run_fine_sdf(
@@ -228,6 +215,25 @@ class FineSDF(CycleStage):
             progress=progress,
             device=self.device,
         )
+
+
+def joint_sdf(task: StageTask, init: Path, gaussians: Path, out_dir: Path, progress: ProgressFn,
+              extra: list[Path]) -> Any:
+    """NeuSG's joint SDF + Gaussians optimisation from an SDF folder and a 3DGS folder (NeuSG and FineSDF use it)."""
+    from stages.neusg.run import run_joint_sdf
+
+    return run_joint_sdf(
+        task.inp("scene"),
+        init / "sdf.h5",
+        gaussians / "gaussians.ply",
+        task.typed("neusg"),
+        task.typed("fine_sdf"),
+        task.typed("mesh"),
+        out_dir,
+        extra_scene_dirs=extra,
+        progress=progress,
+        device=task.device,
+    )
 
 
 class GaussianMesh(CycleStage):

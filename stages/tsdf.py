@@ -112,14 +112,20 @@ class TSDFFusion:
         if depth.shape != (view.height, view.width) or color.shape[:2] != depth.shape:
             raise ValueError(f"view {view.name}: depth {depth.shape} / colour {color.shape} do not match the camera")
         trunc = self.cfg.depth_trunc if self.cfg.depth_trunc > 0 else far_depth(view, self.bbox)
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)  # [H, W]
+        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth < trunc), depth, 0.0).astype(np.float32)  # [H, W]
         if not depth.any():
             return
         depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(np.clip(color, 0, 1), dtype=np.float32)))
         K = o3d_intrinsic(view)
         w2c = o3c.Tensor(np.linalg.inv(view.c2w))
-        blocks = self.grid.compute_unique_block_coordinates(depth_img, K, w2c, 1.0, trunc, self.cfg.sdf_trunc)
+        try:
+            blocks = self.grid.compute_unique_block_coordinates(depth_img, K, w2c, 1.0, trunc, self.cfg.sdf_trunc)
+        except RuntimeError as e:  # open3d aborts when no voxel block is touched (depth outside the volume)
+            if "No block is touched" not in str(e):
+                raise
+            logger.warning("view %s: its depth touches no voxel of the TSDF volume; skipped", view.name)
+            return
         self.grid.integrate(blocks, depth_img, color_img, K, K, w2c, 1.0, trunc, self.cfg.sdf_trunc)
 
     def extract(self) -> trimesh.Trimesh:

@@ -103,3 +103,20 @@ def test_killed_cycle_resumes_without_redoing_finished_stages(tmp_path: Path) ->
     assert not list(tmp_path.glob("demo/*/*.partial"))
     for manifest, mtime in finished.items():  # stages done before the kill were not redone
         assert manifest.stat().st_mtime_ns == mtime, manifest
+
+
+def test_ablation_table_has_every_row(one_cycle: Path) -> None:
+    """The Ablation task reuses the cached cycle and writes one table with baselines, init and NeuSG rows."""
+    cli(one_cycle, "run", "Ablation", "--scene", "demo", "--config", "configs/tiny.yaml")
+    (table,) = one_cycle.glob("demo/Ablation/*/ablation.csv")
+    import csv
+
+    rows = {r["method"]: r for r in csv.DictReader(table.open())}
+    from pipeline.workflows import ABLATION_ROWS
+    from pipeline.neusg import NEUSG_ROWS
+
+    assert set(rows) == {label for label, *_ in ABLATION_ROWS + NEUSG_ROWS}
+    for label, method, *_ in ABLATION_ROWS + NEUSG_ROWS:
+        assert float(rows[label]["psnr"]) > 5, label
+        if method != "gaussians":
+            assert float(rows[label]["chamfer"]) > 0, label
