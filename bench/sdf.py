@@ -1,8 +1,9 @@
 """Benchmark of the SDF stages: training throughput at the coarse and fine settings, demo-preset wall times, memory.
 
 1. Demo presets (configs/demo.yaml over configs/default.yaml) on the built-in demo scene (128 px, 10 training views):
-   CoarseSDF, ExtractMesh, FineSDF with 10 extra views (rendered from the coarse SDF at jittered training poses,
-   standing in for the 3DGS novel views). Wall time of each stage.
+   CoarseSDF, ExtractMesh, FineSDF without extra views (``fine_plain``) and with 10 extra views (rendered from the
+   coarse SDF at jittered training poses, standing in for the 3DGS novel views). Wall time, test PSNR and Chamfer
+   distance to the GT mesh of each stage.
 2. Throughput of one training step at the paper settings (coarse: 96^3, 8192 rays; fine: 256^3, 8192 rays, dual
    colour net) and at the demo settings, started from the demo's coarse SDF at mid-schedule sharpness: rays/s,
    evaluated samples/s (after empty-space skipping and weight culling), marched candidates per ray.
@@ -108,7 +109,7 @@ def run_demo(work: Path, device: torch.device) -> dict:
     mesh_cfg = config_from_dict(MeshConfig, preset("demo", "mesh"))
     fine_cfg = config_from_dict(FineSDFConfig, preset("demo", "fine_sdf"))
     out = {}
-    for name in ("coarse", "mesh", "fine"):
+    for name in ("coarse", "mesh", "fine_plain", "fine"):
         shutil.rmtree(work / name, ignore_errors=True)
         (work / name).mkdir()
     t = time.perf_counter()
@@ -120,13 +121,15 @@ def run_demo(work: Path, device: torch.device) -> dict:
     out["mesh"] = {"seconds": time.perf_counter() - t, "faces": mesh.n_faces, "components": mesh.n_components,
                    "watertight": mesh.watertight}
     extra = extra_views(scene, work / "coarse", work / "extra")
-    t = time.perf_counter()
-    fine = run_fine_sdf(scene, work / "coarse" / "sdf.h5", fine_cfg, mesh_cfg, work / "fine", [extra], device=device)
-    out["fine"] = {"seconds": time.perf_counter() - t, "test_psnr": fine.test_psnr, "train_psnr": fine.final_psnr,
-                   "grid": fine.grid_shape, "iterations": fine.iterations, "rays_per_second": fine.rays_per_second,
-                   "mesh_faces": fine.mesh["n_faces"], "mesh_watertight": fine.mesh["watertight"]}  # fmt: skip
-    for name in ("coarse", "fine"):
-        out[name]["chamfer_gt"] = chamfer_to_gt(scene, work / ("mesh" if name == "coarse" else "fine") / "mesh.ply")
+    for name, dirs in (("fine_plain", []), ("fine", [extra])):  # without / with the extra views
+        t = time.perf_counter()
+        fine = run_fine_sdf(scene, work / "coarse" / "sdf.h5", fine_cfg, mesh_cfg, work / name, dirs, device=device)
+        out[name] = {"seconds": time.perf_counter() - t, "test_psnr": fine.test_psnr, "train_psnr": fine.final_psnr,
+                     "grid": fine.grid_shape, "iterations": fine.iterations, "rays_per_second": fine.rays_per_second,
+                     "extra_views": fine.n_extra_views, "mesh_faces": fine.mesh["n_faces"],
+                     "components": fine.mesh["n_components"], "mesh_watertight": fine.mesh["watertight"]}  # fmt: skip
+    for name in ("coarse", "fine_plain", "fine"):
+        out[name]["chamfer_gt"] = chamfer_to_gt(scene, work / ("mesh" if name == "coarse" else name) / "mesh.ply")
     return out
 
 
@@ -231,7 +234,9 @@ def write_report(result: dict) -> None:
             lines.append(f"| {name} | {v['seconds']:.1f} | {details} |")
     lines += ["", "Notes: samples/s counts the samples evaluated with autograd (after empty-space skipping and weight",
               "culling); marched/ray counts the candidates of the cheap first pass. The machine is shared, so",
-              "timings vary between runs by up to 2x.", ""]  # fmt: skip
+              "timings vary between runs by up to 2x. chamfer_gt: symmetric mean distance between 20k samples of the",
+              "cleaned mesh and of the GT mesh (normalised units, the mug is 1 tall); all cameras look from 21-28 deg",
+              "above, so the mug's bottom and inside are barely observed and dominate what is left.", ""]  # fmt: skip
     (RESULTS / "sdf.md").write_text("\n".join(lines))
 
 

@@ -13,6 +13,8 @@ coarse_sdf:
   lr_feature: 0.03      # fewer, noisier per-voxel gradients than at full size: a calmer feature grid
   inv_s_end: 120.0      # a short schedule: stop sharpening earlier
   tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient (few rays per voxel)
+  grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient: few rays per voxel, Adam random-walks it otherwise
+  diffuse_shortcut: true  # colour grid learns directly (a few hundred iterations are too few for the MLP path)
   log_every: 50         # log rows for a short run
   checkpoint_every: 200 # checkpoints for a short run
 mesh:
@@ -30,6 +32,8 @@ fine_sdf:
   inv_s_start: 120.0    # continue from the coarse schedule's end
   inv_s_end: 300.0      # sharper than coarse, less than the full-size 1000
   tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient
+  grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient (as coarse_sdf)
+  diffuse_shortcut: true  # as coarse_sdf (the carried-over feature grid keeps its meaning)
   log_every: 50         # log rows for a short run
   checkpoint_every: 200 # checkpoints for a short run
 sample_points:

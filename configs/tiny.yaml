@@ -16,6 +16,7 @@ coarse_sdf:
   feature_channels: 4   # tiny feature grid
   hull_resolution: 24   # tiny carving grid
   inv_s_end: 60.0       # a short schedule
+  diffuse_shortcut: true  # as demo
   log_every: 10         # log rows for a short run
   checkpoint_every: 20  # exercises checkpointing
 mesh:
@@ -31,6 +32,7 @@ fine_sdf:
   feature_channels: 4   # tiny feature grid
   inv_s_start: 60.0     # continue from the tiny coarse schedule
   inv_s_end: 120.0      # a short schedule
+  diffuse_shortcut: true  # as demo
   log_every: 10         # log rows for a short run
   checkpoint_every: 20  # exercises checkpointing
 sample_points:

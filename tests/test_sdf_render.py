@@ -142,3 +142,26 @@ def test_resample_is_exact_for_linear_fields():
     lin = lambda p: 0.3 * p[..., 0] - 0.7 * p[..., 1] + 0.2 * p[..., 2] + 0.1  # noqa: E731
     out = G.resample(lin(src.points()), src, dst)
     assert torch.allclose(out, lin(dst.points()), atol=1e-5)
+
+
+def test_smooth_sparse_is_a_symmetric_mass_preserving_blur():
+    geom = G.GridGeometry((0.0, 0.0, 0.0), 1.0, (9, 10, 11))
+    kernel = G.gaussian_kernel(0.8)
+    assert len(kernel) == 5 and abs(float(kernel.sum()) - 1) < 1e-6
+    gen = torch.Generator().manual_seed(0)
+    inner = torch.zeros(geom.shape, dtype=torch.bool)
+    inner[2:-2, 2:-2, 2:-2] = True  # blur support stays inside the grid: the mass is preserved
+    cand = inner.view(-1).nonzero().squeeze(1)
+    a_rows, b_rows = (cand[torch.randperm(len(cand), generator=gen)[:30]].sort().values for _ in range(2))
+    a, b = torch.randn(30, 1, generator=gen), torch.randn(30, 1, generator=gen)
+    ra, sa = G.smooth_sparse(geom, a_rows, a, kernel)
+    rb, sb = G.smooth_sparse(geom, b_rows, b, kernel)
+    assert abs(float(sa.sum() - a.sum())) < 1e-4
+    dense = lambda rows, v: torch.zeros(geom.n_points).index_add_(0, rows, v[:, 0])  # noqa: E731
+    # <blur a, b> == <a, blur b>: the blurred gradient is the gradient through a blurred grid
+    assert torch.allclose((dense(ra, sa) * dense(b_rows, b)).sum(), (dense(a_rows, a) * dense(rb, sb)).sum(), atol=1e-4)
+    # separable blur == the 3D Gaussian
+    one = torch.tensor([geom.flat_offsets(torch.tensor([4, 5, 5]))])
+    rows, vals = G.smooth_sparse(geom, one, torch.ones(1, 1), kernel)
+    k3 = kernel[:, None, None] * kernel[None, :, None] * kernel[None, None, :]
+    assert torch.allclose(dense(rows, vals).view(geom.shape)[2:7, 3:8, 3:8], k3, atol=1e-6)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, run_coarse_sdf, run_extract_mesh
 from stages.sdf import render_sdf, run_fine_sdf
 from stages.sdf.bbox import visual_hull
+from stages.sdf.fine import initial_model as fine_initial_model
 from stages.sdf.grid import GridGeometry, sphere_sdf
 from stages.sdf.io import SDFVolume, read_sdf_h5, write_sdf_h5
 from stages.sdf.synthetic import write_sphere_scene
@@ -123,6 +125,23 @@ def test_fine_stage_consumes_extra_views(scene_dir, tmp_path):
 
     with pytest.raises(InputError, match="split 'extra'"):
         run_fine_sdf(scene_dir, init, cfg, MeshConfig(resolution=32), tmp_path, extra_scene_dirs=[scene_dir])
+
+
+def test_fine_stage_starts_from_the_coarse_colours(scene_dir, tmp_path):
+    out = tmp_path / "coarse"
+    out.mkdir()
+    cfg = coarse_cfg(iterations=20, diffuse_shortcut=True, render_test=False, resolution=20, hull_resolution=20)
+    run_coarse_sdf(scene_dir, cfg, out)
+    coarse = load_model(out / "sdf.h5", out / "color.pt")
+    fcfg = FineSDFConfig(**SMALL, resolution_start=20, resolution=20, upsample_at=(), diffuse_shortcut=True)
+    fine = fine_initial_model(out / "sdf.h5", fcfg, torch.device("cpu"))
+    assert fine.features.abs().mean() > 0.5 * coarse.features.abs().mean() > 0  # resampled (same bbox, ~same grid)
+    view = Scene.load(scene_dir).test_views[0]
+    a, b = render_sdf(coarse, view, np.ones(3)), render_sdf(fine, view, np.ones(3))
+    hit = (a["acc"] > 0.5) & (b["acc"] > 0.5)
+    assert hit.sum() > 50 and np.abs(a["rgb"] - b["rgb"])[hit].mean() < 0.02  # the zero-init geometry net adds 0
+    fresh = fine_initial_model(out / "sdf.h5", dataclasses.replace(fcfg, carry_over=False), torch.device("cpu"))
+    assert not fresh.features.any()
 
 
 def test_scene_without_training_views_raises(tmp_path):

@@ -62,7 +62,9 @@ def initial_model(scene: Scene, cfg: CoarseSDFConfig, device: torch.device) -> t
     sdf = sphere_sdf(geom, centre, radius, device).view(-1)
     sdf = torch.where(inside, sdf, sdf.clamp(min=geom.voxel_size))
     torch.manual_seed(cfg.seed)
-    color = ColorModel("feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs).to(device)
+    color = ColorModel(
+        "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, diffuse=cfg.diffuse_shortcut
+    ).to(device)
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s", geom.shape, geom.voxel_size,
                 "masks" if hull.from_masks else "frustums")  # fmt: skip
     return SDFModel(

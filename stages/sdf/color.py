@@ -36,6 +36,8 @@ class ColorModel(nn.Module):
     ``dual`` (Voxurf fine): a first net on (position, view direction, SDF value, normal) -> RGB logit; a second net on
     (feature-grid features, normal, view direction) adds a residual to the first's *detached* logit. Both outputs
     are supervised; the second is the final colour.
+    ``diffuse``: the first 3 feature channels are added to the feature net's logit (DVGO's diffuse shortcut), so the
+    colour grid learns at the per-voxel learning rate from the first iteration instead of through the MLP.
     """
 
     def __init__(
@@ -46,6 +48,7 @@ class ColorModel(nn.Module):
         depth: int,
         viewdir_freqs: int,
         position_freqs: int = 0,
+        diffuse: bool = False,
     ):
         super().__init__()
         self.kind = kind
@@ -56,7 +59,9 @@ class ColorModel(nn.Module):
             depth=depth,
             viewdir_freqs=viewdir_freqs,
             position_freqs=position_freqs,
+            diffuse=diffuse,
         )
+        self.diffuse = diffuse
         self.viewdir_freqs = viewdir_freqs
         self.position_freqs = position_freqs
         n_dir = 3 * (1 + 2 * viewdir_freqs)
@@ -75,6 +80,8 @@ class ColorModel(nn.Module):
         """Returns ``{"rgb": [N, 3]}`` and, for ``dual``, ``"rgb_geo"``: the first net's colour."""
         d = positional_encoding(dirs, self.viewdir_freqs)
         logit = self.feature_net(torch.cat([features, normals, d], -1))
+        if self.diffuse:
+            logit = logit + features[:, :3]
         if self.kind == "feature":
             return {"rgb": torch.sigmoid(logit)}
         x = positional_encoding(points, self.position_freqs)

@@ -31,9 +31,11 @@ class SDFTrainConfig:
     mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)
     normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
     fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
+    diffuse_shortcut: bool = False  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
+    grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
     occupancy_every: int = 16  # iterations between refreshes of the near-surface occupancy grid
@@ -71,6 +73,7 @@ class FineSDFConfig(SDFTrainConfig):
     position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views
+    carry_over: bool = True  # start from the previous stage's feature grid and colour nets (where shapes match)
 
 
 @dataclass

@@ -9,6 +9,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.scene.model import Scene, View
 from stages.sdf.coarse import load_train_scene
@@ -59,8 +60,27 @@ def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:
     return {it: int(round(cfg.resolution_start * ratio ** ((i + 1) / len(steps)))) for i, it in enumerate(steps)}
 
 
+def carry_over_color(color: ColorModel, color_pt: Path) -> int:
+    """Copy the weights of a previous stage's ``color.pt`` into ``color`` where names and shapes match.
+
+    The coarse ``feature`` net and the fine ``feature_net`` share their inputs, so the fine stage starts from the
+    coarse colours instead of grey. Returns the number of tensors copied (0 when the file is missing).
+    """
+    if not Path(color_pt).exists():
+        return 0
+    saved = torch.load(color_pt, map_location="cpu", weights_only=False)["state_dict"]
+    own = color.state_dict()
+    match = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
+    color.load_state_dict({**own, **match})
+    return len(match)
+
+
 def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> SDFModel:
-    """The initial SDF resampled to ``resolution_start`` over the same bbox; fresh features and colour networks."""
+    """The initial SDF resampled to ``resolution_start`` over the same bbox.
+
+    With ``cfg.carry_over``, the feature grid (same channel count) is resampled too and the colour networks start
+    from the ``color.pt`` next to ``init_sdf`` where shapes match; otherwise features and networks start fresh.
+    """
     vol = read_sdf_h5(init_sdf)
     start = cfg.resolution_start if cfg.upsample_at else cfg.resolution
     geom = GridGeometry.from_bbox(vol.geom.bbox, start)
@@ -68,12 +88,20 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     hull = resample(torch.from_numpy(vol.hull.astype(np.float32)).to(device), vol.geom, geom).reshape(-1) > 0
     torch.manual_seed(cfg.seed)
     color = ColorModel(
-        "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs
-    ).to(device)
+        "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs,
+        diffuse=cfg.diffuse_shortcut,
+    ).to(device)  # fmt: skip
+    features = torch.zeros(geom.n_points, cfg.feature_channels, device=device)
+    if cfg.carry_over:
+        same = vol.features is not None and vol.features.shape[-1] == cfg.feature_channels
+        if same:
+            features = resample(torch.from_numpy(vol.features).to(device), vol.geom, geom).reshape(geom.n_points, -1)
+        n = carry_over_color(color, Path(init_sdf).with_name("color.pt"))
+        logger.info("fine SDF: features %s, %d colour-net tensors carried over", "resampled" if same else "fresh", n)
     return SDFModel(
         geom=geom,
         sdf=sdf.contiguous(),
-        features=torch.zeros(geom.n_points, cfg.feature_channels, device=device),
+        features=features.contiguous(),
         hull=hull,
         color=color,
         inv_s=cfg.inv_s_start,

@@ -234,3 +234,43 @@ def tv_gradient(
         far = table[idx[:, None] + off[None, 7:]]  # [U, 18, D]
         grad = grad + w_grad_tv * ((vals * coef[:7, None]).sum(1) + (far * coef[7:, None]).sum(1))
     return grad * (2 / max(len(idx), 1)), float((diff**2).sum(1).mean() / 2) if len(idx) else 0.0
+
+
+def gaussian_kernel(sigma: float, device: torch.device | None = None) -> torch.Tensor:
+    """Normalised 1D Gaussian taps [2r + 1] with radius r = ceil(2 sigma) (sigma in voxels)."""
+    r = max(1, int(np.ceil(2 * sigma)))
+    x = torch.arange(-r, r + 1, device=device, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def smooth_sparse(
+    geom: GridGeometry, rows: torch.Tensor, values: torch.Tensor, kernel: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Separable Gaussian blur of a sparse single-channel field given at points ``rows`` [U] (values [U, 1]).
+
+    Scattered into a dense box around the rows (their bounds plus the kernel radius, clipped to the grid), blurred
+    with ``kernel`` [K] along each axis (zero outside the grid), and returned as the nonzero points [U'] (sorted)
+    and their values [U', 1]. Blurring an SDF gradient this way equals back-propagating through a Gaussian-smoothed
+    grid (Voxurf) while the stored grid stays the rendered one.
+    """
+    if len(rows) == 0:
+        return rows, values
+    k, r = kernel.to(values.dtype), len(kernel) // 2
+    shape = torch.tensor(geom.shape, device=rows.device)
+    ijk = torch.stack([rows // geom.strides[0], rows // geom.strides[1] % geom.shape[1], rows % geom.shape[2]], -1)
+    lo = (ijk.amin(0) - r).clamp(min=0)
+    hi = torch.minimum(ijk.amax(0) + r + 1, shape)
+    box = [int(x) for x in hi - lo]
+    local = ijk - lo
+    flat = (local[:, 0] * box[1] + local[:, 1]) * box[2] + local[:, 2]
+    dense = values.new_zeros(box[0] * box[1] * box[2]).index_add_(0, flat, values[:, 0]).view(1, 1, *box)
+    for axis in range(3):
+        view = [1, 1, 1, 1, 1]
+        view[2 + axis] = len(k)
+        pad = [0, 0, 0, 0, 0, 0]
+        pad[2 * (2 - axis)] = pad[2 * (2 - axis) + 1] = r  # F.pad counts from the last axis
+        dense = F.conv3d(F.pad(dense, pad), k.view(view))
+    nz = dense[0, 0].nonzero()  # [U', 3] sorted (row-major), hence sorted flat indices
+    out_rows = ((nz + lo) * torch.tensor(geom.strides, device=rows.device)).sum(-1)
+    return out_rows, dense[0, 0][nz[:, 0], nz[:, 1], nz[:, 2]][:, None]

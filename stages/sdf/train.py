@@ -98,7 +98,8 @@ class Trainer:
         background: [3] colour behind the object.
         geo_rgb_weight: weight of the RGB loss on the dual model's first colour (``rgb_geo``), 0 for the coarse model.
         sdf_gradient: optional extra term on the SDF table, ``(model, it, rows [U], grad [U, 1]) -> (rows, grad)``:
-            returns this step's sparse SDF gradient with its own added, before the Adam update (NeuSG's guidance).
+            returns this step's sparse SDF gradient with its own added, before the Gaussian blur
+            (``grad_smooth_sigma``) and the Adam update (NeuSG's guidance).
     """
 
     def __init__(
@@ -111,6 +112,7 @@ class Trainer:
         self.geo_rgb_weight = geo_rgb_weight
         self.generator = torch.Generator(device=model.device).manual_seed(cfg.seed)
         self.net_opt = torch.optim.Adam(model.color.parameters(), lr=cfg.lr_net)
+        self.smooth_kernel = G.gaussian_kernel(cfg.grad_smooth_sigma, model.device) if cfg.grad_smooth_sigma else None
         self.iteration = 0
         self.rows: list[dict] = []
         self.elapsed = 0.0
@@ -195,6 +197,8 @@ class Trainer:
             sdf_rows = gather.sdf_rows
             if self.sdf_gradient is not None:
                 sdf_rows, sdf_grad = self.sdf_gradient(model, it, sdf_rows, sdf_grad)
+            if self.smooth_kernel is not None:
+                sdf_rows, sdf_grad = G.smooth_sparse(model.geom, sdf_rows, sdf_grad, self.smooth_kernel)
             self.sdf_opt.step(sdf_rows, sdf_grad, lr)
             self.feat_opt.step(gather.feat_rows, feat_grad, lr)
             for group in self.net_opt.param_groups:
