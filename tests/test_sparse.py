@@ -12,20 +12,9 @@ import torch
 import trimesh
 
 from stages.common import InputError
+from stages.scene.demo import look_at
 from stages.scene.model import Scene, View
 from stages.sparse import SparseConfig, epipolar_matches, fundamental_matrix, load_points, run_sparse_points
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """[4, 4] OpenCV camera-to-world looking from ``eye`` at ``target`` (x right, y down, z forward)."""
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    c2w[:3, 3] = eye
-    return c2w
 
 
 def voxel_texture(points: np.ndarray, seed: int, cells: float = 14.0) -> np.ndarray:
