@@ -101,7 +101,7 @@ def print_status(task: luigi.Task) -> None:
 
 
 def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
-    env: dict[str, Any] = {"workers": args.workers}
+    env: dict[str, Any] = {"workers": args.workers, "log_level": "INFO"}  # Luigi's default DEBUG floods the console
     if args.scheduler_host:
         env.update(scheduler_host=args.scheduler_host, scheduler_port=args.scheduler_port)
     else:
