@@ -61,6 +61,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
@@ -103,6 +104,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

@@ -34,9 +34,12 @@ def visual_hull(
 ) -> Hull:
     """Carve the scene box with the views' masks (views without a mask only count for visibility).
 
-    A grid point survives when at least one view sees it and no view with a mask sees it on background. Without any
-    mask the frustums alone decide (points seen by at least one camera). The result is dilated by one cell and its
-    bounds padded by ``padding`` of the extent.
+    A grid point survives when at least one view sees it and no view with a mask puts it on background. A point in
+    front of a masked camera but outside its image takes the mask value of the nearest border pixel: the object leaves
+    the frame only where its mask touches the border (DTU's objects fill the frame and are cut by it), so everything
+    else outside the frame is carved too. Points behind a camera are left to the other views. Without any mask the
+    frustums alone decide (points seen by at least one camera). The result is dilated by one cell and its bounds
+    padded by ``padding`` of the extent.
 
     Args:
         views: calibrated views (masks optional).
@@ -65,9 +68,10 @@ def visual_hull(
         from_masks = True
         if dilation > 0:
             mask = cv2.dilate(mask.astype(np.uint8), kernel) > 0
-        inside = np.zeros(len(pts), dtype=bool)
-        inside[in_img] = mask[vi[in_img], ui[in_img]]
-        keep &= ~in_img | inside
+        front = z > 1e-6
+        inside = np.ones(len(pts), dtype=bool)
+        inside[front] = mask[np.clip(vi[front], 0, v.height - 1), np.clip(ui[front], 0, v.width - 1)]
+        keep &= inside
     occupied = (seen & keep).reshape(geom.shape)
     if not occupied.any():
         raise InputError(source, "visual hull is empty: no grid point is inside all masks")

@@ -63,7 +63,8 @@ def initial_model(scene: Scene, cfg: CoarseSDFConfig, device: torch.device) -> t
     sdf = torch.where(inside, sdf, sdf.clamp(min=geom.voxel_size))
     torch.manual_seed(cfg.seed)
     color = ColorModel(
-        "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, diffuse=cfg.diffuse_shortcut
+        "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
+        diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent,
     ).to(device)
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s", geom.shape, geom.voxel_size,
                 "masks" if hull.from_masks else "frustums")  # fmt: skip

@@ -38,6 +38,8 @@ class ColorModel(nn.Module):
     are supervised; the second is the final colour.
     ``diffuse``: the first 3 feature channels are added to the feature net's logit (DVGO's diffuse shortcut), so the
     colour grid learns at the per-voxel learning rate from the first iteration instead of through the MLP.
+    ``view_dependent=False`` leaves the view direction out of both nets: every view must see the same colour at a
+    point, so with few views the geometry, not the colour net, has to explain the photos (shape-radiance ambiguity).
     """
 
     def __init__(
@@ -49,6 +51,7 @@ class ColorModel(nn.Module):
         viewdir_freqs: int,
         position_freqs: int = 0,
         diffuse: bool = False,
+        view_dependent: bool = True,
     ):
         super().__init__()
         self.kind = kind
@@ -60,11 +63,13 @@ class ColorModel(nn.Module):
             viewdir_freqs=viewdir_freqs,
             position_freqs=position_freqs,
             diffuse=diffuse,
+            view_dependent=view_dependent,
         )
         self.diffuse = diffuse
         self.viewdir_freqs = viewdir_freqs
         self.position_freqs = position_freqs
-        n_dir = 3 * (1 + 2 * viewdir_freqs)
+        self.view_dependent = view_dependent
+        n_dir = 3 * (1 + 2 * viewdir_freqs) if view_dependent else 0
         self.feature_net = mlp(feature_channels + 3 + n_dir, width, depth, 3)
         if kind == "dual":
             self.geometry_net = mlp(3 * (1 + 2 * position_freqs) + n_dir + 1 + 3, width, depth, 3)
@@ -78,7 +83,7 @@ class ColorModel(nn.Module):
         features: torch.Tensor,  # [N, C]
     ) -> dict[str, torch.Tensor]:
         """Returns ``{"rgb": [N, 3]}`` and, for ``dual``, ``"rgb_geo"``: the first net's colour."""
-        d = positional_encoding(dirs, self.viewdir_freqs)
+        d = positional_encoding(dirs, self.viewdir_freqs) if self.view_dependent else dirs[:, :0]
         logit = self.feature_net(torch.cat([features, normals, d], -1))
         if self.diffuse:
             logit = logit + features[:, :3]

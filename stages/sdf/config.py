@@ -35,6 +35,7 @@ class SDFTrainConfig:
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
+    view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
