@@ -44,6 +44,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.005          # Adam learning rate of the SDF grid (normalised length units)
+  sdf_adam: element      # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -76,6 +77,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
   init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
+  point_weight: 0.0      # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
 mesh:                   # ExtractMesh: marching cubes + largest-component cleaning (stages/sdf/config.py MeshConfig)
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)
@@ -87,6 +89,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.002          # Adam learning rate of the SDF grid
+  sdf_adam: element      # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration

@@ -67,10 +67,19 @@ class CoarseSDF(SceneStage):
     sections = ("coarse_sdf",)
     gpu = True
 
+    def upstream(self) -> dict[str, StageTask]:
+        up = super().upstream()
+        if float((self.cfg.get("coarse_sdf") or {}).get("point_weight", 0.0)) > 0:
+            up["sparse"] = self.clone(SparsePoints)  # the sparse-point anchor's points
+        return up
+
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.sdf.coarse import run_coarse_sdf
 
-        return run_coarse_sdf(self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device)
+        points = self.inp("sparse") / "points3D.ply" if "sparse" in self.upstream() else None
+        return run_coarse_sdf(
+            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, sparse_points=points
+        )
 
 
 class ExtractMesh(StageTask):

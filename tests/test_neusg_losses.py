@@ -8,7 +8,8 @@ import torch
 
 from stages.gaussians.model import GaussianModel
 from stages.neusg.config import NeuSGConfig
-from stages.neusg.guidance import Guidance, grid_sdf, usable
+from stages.neusg.guidance import Guidance, usable
+from stages.sdf.query import grid_sdf
 from stages.neusg.losses import align_loss, guidance_losses, scale_loss, thin_axis
 from stages.sdf.color import ColorModel
 from stages.sdf.grid import GridGeometry, sphere_sdf

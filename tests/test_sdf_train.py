@@ -15,6 +15,7 @@ from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, r
 from stages.sdf import render_sdf, run_fine_sdf
 from stages.sdf.bbox import visual_hull
 from stages.sdf.fine import initial_model as fine_initial_model
+from stages.sdf import grid as G
 from stages.sdf.grid import GridGeometry, sphere_sdf
 from stages.sdf.io import SDFVolume, read_sdf_h5, write_sdf_h5
 from stages.sdf.synthetic import write_sphere_scene
@@ -79,6 +80,28 @@ def test_coarse_training_converges_to_the_sphere(scene_dir, tmp_path):
     view = Scene.load(scene_dir).test_views[0]
     img = render_sdf(model, view, np.ones(3))
     assert img["rgb"].shape == (32, 32, 3) and (img["acc"] > 0.5).sum() > 50
+
+
+def test_sdf_outside_the_hull_never_moves(scene_dir):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(scene_dir)
+    cfg = coarse_cfg(iterations=5, render_test=False)
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    outside = (~model.hull).nonzero().squeeze(1)
+    before = model.sdf.clone()
+
+    def push_outside_down(model, it, rows, grad):  # a gradient that would grow a surface outside the hull
+        return torch.cat([rows, outside]), torch.cat([grad, torch.ones(len(outside), 1)])
+
+    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), model.device)
+    trainer = Trainer(model, pool, cfg, scene.background_rgb, sdf_gradient=push_outside_down)
+    for it in range(5):
+        trainer.step(it)
+    assert len(outside) and torch.equal(model.sdf[outside], before[outside])
+    assert not torch.equal(model.sdf[model.hull], before[model.hull])
 
 
 def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path):
@@ -148,3 +171,72 @@ def test_scene_without_training_views_raises(tmp_path):
     root = write_sphere_scene(tmp_path / "s", n_train=2, n_test=1, resolution=16, split="extra")
     with pytest.raises(InputError, match="no training views"):
         run_coarse_sdf(root, coarse_cfg(iterations=1), tmp_path)
+
+
+def _sphere_model(resolution: int, radius: float):
+    from stages.sdf.color import ColorModel
+    from stages.sdf.model import SDFModel
+
+    geom = GridGeometry.from_bbox(np.array([[-1.0] * 3, [1.0] * 3]), resolution)
+    sdf = sphere_sdf(geom, np.zeros(3), radius, None).reshape(-1, 1).contiguous()
+    color = ColorModel("feature", 4, 8, 1, 1)
+    hull = torch.ones(geom.n_points, dtype=torch.bool)
+    return SDFModel(geom, sdf, torch.zeros(geom.n_points, 4), hull, color, 50.0)
+
+
+def _points_on_sphere(n: int, radius: float, seed: int = 0) -> torch.Tensor:
+    d = torch.randn(n, 3, generator=torch.Generator().manual_seed(seed))
+    return radius * d / d.norm(dim=-1, keepdim=True)
+
+
+def test_point_anchor_gradient_matches_finite_differences():
+    from stages.sdf.anchor import PointAnchor
+
+    model = _sphere_model(12, 0.5)
+    model.sdf += 0.01 * torch.randn(model.sdf.shape, generator=torch.Generator().manual_seed(1))
+    anchor = PointAnchor(_points_on_sphere(20, 0.45), weight=0.7)
+    empty = torch.zeros(0, dtype=torch.long), torch.zeros(0, 1)
+    rows, grad = anchor(model, 0, *empty)
+    assert len(rows) == len(torch.unique(rows)) and len(rows) > 0
+
+    def loss() -> float:
+        cells = G.lookup(model.geom, anchor.points)
+        values = model.sdf[G.stencil_indices(model.geom, cells, False), 0]
+        return 0.7 * float((values * cells.weights).sum(-1).abs().mean())
+
+    eps = 1e-4
+    for k in torch.randperm(len(rows), generator=torch.Generator().manual_seed(2))[:6]:
+        r = int(rows[k])
+        model.sdf[r, 0] += eps
+        up = loss()
+        model.sdf[r, 0] -= 2 * eps
+        down = loss()
+        model.sdf[r, 0] += eps
+        assert abs((up - down) / (2 * eps) - float(grad[k, 0])) < 1e-3
+
+
+def test_point_anchor_pulls_the_zero_level_onto_the_points():
+    from stages.sdf.anchor import PointAnchor
+    from stages.sdf.optim import SparseAdam
+
+    model = _sphere_model(24, 0.35)
+    points = _points_on_sphere(400, 0.5)
+    anchor = PointAnchor(points, weight=1.0)
+    opt = SparseAdam(model.sdf, 5e-3)
+    losses = []
+    for it in range(300):
+        rows, grad = anchor(model, it, torch.zeros(0, dtype=torch.long), torch.zeros(0, 1))
+        losses.append(anchor.last_loss)
+        opt.step(rows, grad)
+    assert losses[0] > 0.14  # the zero level starts 0.15 inside the points
+    assert losses[-1] < 0.1 * model.geom.voxel_size  # ... and ends within a tenth of a voxel of them
+
+
+def test_point_anchor_needs_points(tmp_path):
+    from stages.sdf.anchor import PointAnchor
+    from stages.sparse import EMPTY_PLY
+
+    path = tmp_path / "points3D.ply"
+    path.write_bytes(EMPTY_PLY)
+    with pytest.raises(InputError, match="points3D.ply.*no sparse points"):
+        PointAnchor.from_ply(path, 0.1, torch.device("cpu"))

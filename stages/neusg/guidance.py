@@ -10,49 +10,15 @@ from torch import Tensor
 
 from stages.gaussians.model import GaussianModel
 from stages.neusg.config import NeuSGConfig
-from stages.neusg.losses import GuidanceLosses, SDFFn, guidance_losses, point_loss, scale_loss
-from stages.sdf import grid as G
+from stages.neusg.losses import GuidanceLosses, guidance_losses, point_loss, scale_loss
 from stages.sdf.model import SDFModel
-from stages.sdf.render import Gather, dense_gather
+from stages.sdf.query import grid_sdf, inside_hull, merge_rows
 from stages.sdf.train import SparseGather
-
-
-def grid_sdf(model: SDFModel, gather: Optional[Gather] = None) -> SDFFn:
-    """The SDF model's own trilinear value (8 corners) and central-difference gradient (56-point stencil) at points
-    inside the grid, as the renderer evaluates them.
-
-    Args:
-        model: the SDF model.
-        gather: how grid values are read (default: straight from the table, no gradient to it); a
-            :class:`stages.sdf.train.SparseGather` makes the result differentiable w.r.t. the rows it reads.
-    """
-    gather = gather or dense_gather(model)
-
-    def fn(points: Tensor, with_gradient: bool = True) -> tuple[Tensor, Optional[Tensor]]:
-        cells = G.lookup(model.geom, points)
-        values, _ = gather(G.stencil_indices(model.geom, cells, with_gradient))
-        if with_gradient:
-            return G.interpolate_sdf(values, cells.weights, model.geom.voxel_size)
-        return (values * cells.weights).sum(-1), None
-
-    return fn
-
-
-def merge_rows(rows: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    """Sum the gradients [N, D] of repeated table rows [N] -> unique rows [U], gradient [U, D]."""
-    uniq, inv = torch.unique(rows, return_inverse=True)
-    return uniq, grad.new_zeros(len(uniq), grad.shape[1]).index_add_(0, inv, grad)
 
 
 def usable(model: SDFModel, gaussians: GaussianModel, min_opacity: float) -> Tensor:
     """[M] indices of the Gaussians that guide the SDF: centre inside the grid and the visual hull, opacity >= min."""
-    means = gaussians.means.detach()
-    box = means.new_tensor(G.margin_box(model.geom))  # [2, 3] where the grid's stencils are defined
-    ok = ((means >= box[0]) & (means <= box[1])).all(-1)
-    nearest = ((means - means.new_tensor(model.geom.origin)) / model.geom.voxel_size).round().long()
-    hi = torch.tensor(model.geom.shape, device=means.device) - 1
-    flat = (torch.minimum(nearest.clamp(min=0), hi) * torch.tensor(model.geom.strides, device=means.device)).sum(-1)
-    ok &= model.hull[flat]
+    ok = inside_hull(model, gaussians.means.detach())
     if min_opacity > 0:
         ok &= gaussians.opacities.detach() >= min_opacity
     return ok.nonzero().squeeze(1)

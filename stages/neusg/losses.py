@@ -11,15 +11,13 @@ only pick the axis). Callers choose the receiving side by detaching the other (s
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 import torch
 from torch import Tensor
 
 from stages.gaussians.rasterize import quat_to_rotmat
+from stages.sdf.query import SDFFn
 
-# (points [N, 3], with_gradient) -> (f(p) [N], grad f(p) [N, 3], or None when with_gradient is False)
-SDFFn = Callable[[Tensor, bool], tuple[Tensor, Optional[Tensor]]]
 
 
 def _mean(x: Tensor) -> Tensor:

@@ -11,6 +11,7 @@ import torch
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.scene.model import Scene
+from stages.sdf.anchor import PointAnchor
 from stages.sdf.bbox import visual_hull
 from stages.sdf.color import ColorModel
 from stages.sdf.config import CoarseSDFConfig
@@ -84,6 +85,7 @@ def run_coarse_sdf(
     out_dir: Path,
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
+    sparse_points: Optional[Path] = None,
 ) -> CoarseSDFResult:
     """Train a coarse SDF grid on the training views of a prepared scene.
 
@@ -94,6 +96,7 @@ def run_coarse_sdf(
             (and ``checkpoint.pt`` while training: a second call on the same folder resumes from it).
         progress: progress callback.
         device: torch device (default CPU).
+        sparse_points: ``points3D.ply`` of SparsePoints, the anchor's points (needed when ``cfg.point_weight > 0``).
 
     Returns:
         The run's key figures.
@@ -103,7 +106,14 @@ def run_coarse_sdf(
     scene = load_train_scene(scene_dir)
     model, from_masks = initial_model(scene, cfg, device)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
-    trainer = Trainer(model, pool, cfg, scene.background_rgb)
+    anchor = None
+    if cfg.point_weight > 0:
+        if sparse_points is None:
+            raise ValueError("coarse_sdf.point_weight > 0 needs the sparse points (points3D.ply)")
+        anchor = PointAnchor.from_ply(sparse_points, cfg.point_weight, device)
+        logger.info("sparse-point anchor: %d of %d points inside the visual hull, weight %g",
+                    anchor.n_inside(model), len(anchor.points), cfg.point_weight)  # fmt: skip
+    trainer = Trainer(model, pool, cfg, scene.background_rgb, sdf_gradient=anchor)
     trainer.run(out_dir, progress, "coarse SDF")
     test_psnr = trainer.write_outputs(out_dir, "coarse", scene.test_views)
     last = trainer.rows[-1]

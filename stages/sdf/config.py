@@ -6,6 +6,7 @@ from typing import Literal
 
 RgbLoss = Literal["mse", "l1"]
 GradientMode = Literal["central", "trilinear"]
+AdamNormalise = Literal["element", "max"]
 
 
 @dataclass
@@ -18,6 +19,7 @@ class SDFTrainConfig:
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
     feature_channels: int = 12  # channels of the colour feature grid
     lr_sdf: float = 5e-3  # Adam learning rate of the SDF grid (normalised length units)
+    sdf_adam: AdamNormalise = "element"  # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
     lr_feature: float = 0.1  # Adam learning rate of the feature grid
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
@@ -56,6 +58,7 @@ class CoarseSDFConfig(SDFTrainConfig):
     mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
+    point_weight: float = 0.0  # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
 
 
 @dataclass

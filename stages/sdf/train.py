@@ -119,7 +119,7 @@ class Trainer:
         self._reset_grid_state()
 
     def _reset_grid_state(self) -> None:
-        self.sdf_opt = SparseAdam(self.model.sdf, self.cfg.lr_sdf)
+        self.sdf_opt = SparseAdam(self.model.sdf, self.cfg.lr_sdf, normalise=self.cfg.sdf_adam)
         self.feat_opt = SparseAdam(self.model.features, self.cfg.lr_feature)
         self.gather = SparseGather(self.model)
         self.occupancy: Optional[torch.Tensor] = None
@@ -199,6 +199,10 @@ class Trainer:
                 sdf_rows, sdf_grad = self.sdf_gradient(model, it, sdf_rows, sdf_grad)
             if self.smooth_kernel is not None:
                 sdf_rows, sdf_grad = G.smooth_sparse(model.geom, sdf_rows, sdf_grad, self.smooth_kernel)
+            # outside the visual hull the SDF stays at its positive initial value: the blur and the stencils reach
+            # there, but nothing is rendered there, so a surface it grew would be in the mesh and in no image
+            inside = model.hull[sdf_rows]
+            sdf_rows, sdf_grad = sdf_rows[inside], sdf_grad[inside]
             self.sdf_opt.step(sdf_rows, sdf_grad, lr)
             self.feat_opt.step(gather.feat_rows, feat_grad, lr)
             for group in self.net_opt.param_groups:
