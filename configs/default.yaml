@@ -44,7 +44,6 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.005          # Adam learning rate of the SDF grid (normalised length units)
-  sdf_adam: element      # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -63,7 +62,8 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
-  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
+  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
@@ -89,7 +89,6 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.002          # Adam learning rate of the SDF grid
-  sdf_adam: element      # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -108,7 +107,8 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
-  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
+  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid

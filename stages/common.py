@@ -81,6 +81,11 @@ def config_from_dict(cls: type[T], values: dict[str, Any]) -> T:
     for f in fields(cls):  # type: ignore[arg-type]
         if f.name in values:
             v = values[f.name]
+            if isinstance(f.default, float) and isinstance(v, str):  # YAML 1.1 reads 1e-6 (no dot) as a string
+                try:
+                    v = float(v)
+                except ValueError:
+                    raise KeyError(f"{cls.__name__}.{f.name}: expected a number, got {v!r}") from None
             kwargs[f.name] = tuple(v) if isinstance(v, list) else v
     return cls(**kwargs)
 

@@ -17,6 +17,13 @@ def test_override_and_files_merge() -> None:
     assert parse_overrides("a.b=1 c='x y'") == [("a.b", 1), ("c", "x y")]
 
 
+def test_exponent_without_dot_is_a_number() -> None:
+    cfg = load_config("", "coarse_sdf.lr_sdf=1e-3")  # YAML 1.1 reads this as the string "1e-3"
+    assert section(cfg, "coarse_sdf").lr_sdf == 1e-3
+    with pytest.raises(ConfigError, match="lr_sdf: expected a number, got 'fast'"):
+        section(load_config("", "coarse_sdf.lr_sdf=fast"), "coarse_sdf")
+
+
 def test_unknown_key_names_closest() -> None:
     with pytest.raises(ConfigError, match="did you mean 'scene.n_train'"):
         load_config("", "scene.n_trian=3")

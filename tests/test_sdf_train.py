@@ -104,8 +104,40 @@ def test_sdf_outside_the_hull_never_moves(scene_dir):
     assert not torch.equal(model.sdf[model.hull], before[model.hull])
 
 
-def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path):
-    cfg = coarse_cfg(iterations=40, checkpoint_every=20, render_test=False, resolution=20, hull_resolution=20)
+def test_smooth_render_renders_the_blur_of_the_raw_grid(scene_dir):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(scene_dir)
+    cfg = coarse_cfg(iterations=5, render_test=False, smooth_render=True, grad_smooth_sigma=1.0)
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    trainer = Trainer(model, PixelPool(scene.train_views, [1.0] * 6, model.device), cfg, scene.background_rgb)
+    raw0 = trainer.raw_sdf.clone()
+    for it in range(5):
+        trainer.step(it)
+    assert not torch.equal(trainer.raw_sdf, raw0)  # Adam moves the raw grid ...
+    blurred = G.blur_dense(trainer.raw_sdf, model.geom, G.gaussian_kernel(1.0))
+    inside = model.hull
+    assert torch.allclose(model.sdf[inside], blurred[inside], atol=1e-6)  # ... and the model renders its blur
+    assert torch.equal(model.sdf[~inside], trainer.raw_sdf[~inside])
+
+
+def test_blur_dense_keeps_linear_fields_and_damps_noise():
+    geom = GridGeometry((0.0, 0.0, 0.0), 0.1, (12, 10, 14))
+    pts = geom.points().reshape(-1, 3)
+    linear = (pts @ torch.tensor([0.3, -0.5, 0.8]))[:, None] + 0.1
+    kernel = G.gaussian_kernel(1.5)
+    assert torch.allclose(G.blur_dense(linear, geom, kernel).view(*geom.shape)[3:-3, 3:-3, 3:-3],
+                          linear.view(*geom.shape)[3:-3, 3:-3, 3:-3], atol=1e-5)  # fmt: skip
+    noise = torch.randn(geom.n_points, 1, generator=torch.Generator().manual_seed(0))
+    assert G.blur_dense(noise, geom, kernel).std() < 0.3 * noise.std()
+
+
+@pytest.mark.parametrize("smooth_render", [False, True])
+def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path, smooth_render):
+    cfg = coarse_cfg(iterations=40, checkpoint_every=20, render_test=False, resolution=20, hull_resolution=20,
+                     smooth_render=smooth_render)  # fmt: skip
     ref = tmp_path / "ref"
     ref.mkdir()
     run_coarse_sdf(scene_dir, cfg, ref)

@@ -6,7 +6,6 @@ from typing import Literal
 
 RgbLoss = Literal["mse", "l1"]
 GradientMode = Literal["central", "trilinear"]
-AdamNormalise = Literal["element", "max"]
 
 
 @dataclass
@@ -19,7 +18,6 @@ class SDFTrainConfig:
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
     feature_channels: int = 12  # channels of the colour feature grid
     lr_sdf: float = 5e-3  # Adam learning rate of the SDF grid (normalised length units)
-    sdf_adam: AdamNormalise = "element"  # SDF Adam normalisation: element (Adam) | max (one scale per step, keeps smoothness)
     lr_feature: float = 0.1  # Adam learning rate of the feature grid
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
@@ -38,7 +36,8 @@ class SDFTrainConfig:
     net_depth: int = 3  # hidden layers of the colour MLP(s)
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
-    grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient before Adam (Voxurf smoothing); 0 = off
+    grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+    smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
     occupancy_every: int = 16  # iterations between refreshes of the near-surface occupancy grid

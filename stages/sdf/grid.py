@@ -244,6 +244,19 @@ def gaussian_kernel(sigma: float, device: torch.device | None = None) -> torch.T
     return k / k.sum()
 
 
+def blur_dense(table: torch.Tensor, geom: GridGeometry, kernel: torch.Tensor) -> torch.Tensor:
+    """Separable Gaussian blur of a whole single-channel table [V, 1] with ``kernel`` [K] (border values repeated)."""
+    k, r = kernel.to(table.dtype), len(kernel) // 2
+    vol = table.view(1, 1, *geom.shape)
+    for axis in range(3):
+        view = [1, 1, 1, 1, 1]
+        view[2 + axis] = len(k)
+        pad = [0, 0, 0, 0, 0, 0]
+        pad[2 * (2 - axis)] = pad[2 * (2 - axis) + 1] = r  # F.pad counts from the last axis
+        vol = F.conv3d(F.pad(vol, pad, mode="replicate"), k.view(view))
+    return vol.reshape(-1, 1)
+
+
 def smooth_sparse(
     geom: GridGeometry, rows: torch.Tensor, values: torch.Tensor, kernel: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -252,7 +265,8 @@ def smooth_sparse(
     Scattered into a dense box around the rows (their bounds plus the kernel radius, clipped to the grid), blurred
     with ``kernel`` [K] along each axis (zero outside the grid), and returned as the nonzero points [U'] (sorted)
     and their values [U', 1]. Blurring an SDF gradient this way equals back-propagating through a Gaussian-smoothed
-    grid (Voxurf) while the stored grid stays the rendered one.
+    grid (Voxurf's smoothed SDF, see :func:`blur_dense` and ``smooth_render``), or, when the unblurred grid is the
+    rendered one, a smoothed descent direction.
     """
     if len(rows) == 0:
         return rows, values

@@ -5,26 +5,13 @@ import torch
 
 
 class SparseAdam:
-    """Lazy Adam: only the rows given to :meth:`step` move; untouched rows keep their parameters and moments.
+    """Lazy Adam: only the rows given to :meth:`step` move; untouched rows keep their parameters and moments."""
 
-    ``normalise``: how the first moment is scaled. ``"element"`` is Adam's own per-element second moment.
-    ``"max"`` divides by the largest second moment of the step's rows (UniformAdam of Nicolet et al., "Large Steps in
-    Inverse Rendering of Geometry", 2021): the update is the momentum scaled by one number, so a spatially smooth
-    (blurred) gradient gives a smooth update; per-element normalisation turns a noisy gradient into +-lr steps of
-    every touched voxel, and the grid random-walks.
-    """
-
-    def __init__(
-        self, table: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.99), eps: float = 1e-15,
-        normalise: str = "element",
-    ):  # fmt: skip
-        if normalise not in ("element", "max"):
-            raise ValueError(f"unknown Adam normalisation {normalise!r} (element | max)")
+    def __init__(self, table: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.99), eps: float = 1e-15):
         self.table = table  # [V, D], updated in place
         self.lr = lr
         self.betas = betas
         self.eps = eps
-        self.normalise = normalise
         self.m = torch.zeros_like(table)
         self.v = torch.zeros_like(table)
         self.t = 0
@@ -40,9 +27,7 @@ class SparseAdam:
         v = self.v.index_select(0, rows).mul_(b2).addcmul_(grad, grad, value=1 - b2)
         self.m.index_copy_(0, rows, m)
         self.v.index_copy_(0, rows, v)
-        if self.normalise == "max":
-            v = v.amax().expand_as(v)
-        denom = (v / (1 - b2**self.t)).sqrt().add_(self.eps)
+        denom = (v / (1 - b2**self.t)).sqrt_().add_(self.eps)
         update = m.div_(denom).mul_(self.lr * lr_factor / (1 - b1**self.t))
         self.table.index_add_(0, rows, update, alpha=-1)
 

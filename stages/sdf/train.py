@@ -118,21 +118,38 @@ class Trainer:
         self.elapsed = 0.0
         self._reset_grid_state()
 
-    def _reset_grid_state(self) -> None:
-        self.sdf_opt = SparseAdam(self.model.sdf, self.cfg.lr_sdf, normalise=self.cfg.sdf_adam)
+    def _reset_grid_state(self, raw_sdf: Optional[torch.Tensor] = None) -> None:
+        """Fresh optimisers and gather for the model's current grid; ``raw_sdf`` [V, 1]: the grid behind the
+        rendered one (``smooth_render``; default: the model's SDF)."""
+        # smooth_render: Adam moves ``raw_sdf``; the model's (rendered, saved) SDF is its blur, refreshed every step
+        self.raw_sdf = None
+        if self.cfg.smooth_render:
+            if self.smooth_kernel is None:
+                raise ValueError("smooth_render needs grad_smooth_sigma > 0 (the blur it renders)")
+            self.raw_sdf = (self.model.sdf if raw_sdf is None else raw_sdf).clone()
+            self._render_raw()
+        table = self.model.sdf if self.raw_sdf is None else self.raw_sdf
+        self.sdf_opt = SparseAdam(table, self.cfg.lr_sdf)
         self.feat_opt = SparseAdam(self.model.features, self.cfg.lr_feature)
         self.gather = SparseGather(self.model)
         self.occupancy: Optional[torch.Tensor] = None
+
+    def _render_raw(self) -> None:
+        """The rendered SDF = blur of the raw grid inside the hull (outside it the frozen raw values)."""
+        m = self.model
+        blurred = G.blur_dense(self.raw_sdf, m.geom, self.smooth_kernel)
+        m.sdf.copy_(torch.where(m.hull[:, None], blurred, self.raw_sdf))
 
     def regrid(self, geom: G.GridGeometry) -> None:
         """Progressive upsampling: resample the SDF, feature and hull tables to ``geom``; optimiser moments reset."""
         m, old = self.model, self.model.geom
         shape = old.shape
-        m.sdf = G.resample(m.sdf.view(*shape), old, geom).reshape(-1, 1).contiguous()
-        m.features = G.resample(m.features.view(*shape, -1), old, geom).reshape(geom.n_points, -1).contiguous()
-        m.hull = G.resample(m.hull.view(*shape).float(), old, geom).reshape(-1) > 0
+        up = lambda t: G.resample(t.view(*shape, -1), old, geom).reshape(geom.n_points, -1).contiguous()  # noqa: E731
+        raw = None if self.raw_sdf is None else up(self.raw_sdf)
+        m.sdf, m.features = up(m.sdf), up(m.features)
+        m.hull = up(m.hull.float())[:, 0] > 0
         m.geom = geom
-        self._reset_grid_state()
+        self._reset_grid_state(raw)
         logger.info("SDF grid upsampled to %s (voxel %.4f)", geom.shape, geom.voxel_size)
 
     # -- schedules -------------------------------------------------------------------------------------------------
@@ -204,6 +221,8 @@ class Trainer:
             inside = model.hull[sdf_rows]
             sdf_rows, sdf_grad = sdf_rows[inside], sdf_grad[inside]
             self.sdf_opt.step(sdf_rows, sdf_grad, lr)
+            if self.raw_sdf is not None:
+                self._render_raw()
             self.feat_opt.step(gather.feat_rows, feat_grad, lr)
             for group in self.net_opt.param_groups:
                 group["lr"] = cfg.lr_net * lr
@@ -226,6 +245,7 @@ class Trainer:
             "iteration": self.iteration,
             "geom": m.geom.to_dict(),
             "sdf": m.sdf,
+            "raw_sdf": self.raw_sdf,
             "features": m.features,
             "hull": m.hull,
             "occupancy": self.occupancy,
@@ -243,7 +263,7 @@ class Trainer:
         g = state["geom"]
         m.geom = G.GridGeometry(tuple(g["origin"]), float(g["voxel_size"]), tuple(g["shape"]))
         m.sdf, m.features, m.hull = state["sdf"], state["features"], state["hull"]
-        self._reset_grid_state()
+        self._reset_grid_state(state.get("raw_sdf"))
         self.occupancy = state["occupancy"]
         m.color.load_state_dict(state["color"])
         self.net_opt.load_state_dict(state["net_opt"])
