@@ -6,6 +6,10 @@ scene:
   test_views: [1, 2, 9, 10, 11, 12, 14, 15, 23, 24, 26, 27, 29, 30, 31, 32, 33, 34, 35, 41, 42, 43, 45, 46, 47]
   downscale: 4
   background: black
+coarse_sdf:             # sparse views (bench/results/dtu_coarse.md): colour cannot explain what geometry must
+  view_dependent: false # one colour per point: 5 views cannot tell view-dependent colour from wrong depth
+  smooth_render: true   # Voxurf's smoothed SDF: the photo texture cannot carve voxel-sized grooves
+  point_weight: 0.1     # pin the surface to the SfM points (Geo-NeuS): the paper's normal priors are not shipped
 sparse:
   max_image_size: 800   # SIFT at half resolution: the epipolar matcher costs ~8 s per pair at full size on CPU
 evaluate:

@@ -320,10 +320,13 @@ def write_points(rec: pycolmap.Reconstruction, path: Path) -> tuple[np.ndarray, 
 
 
 def load_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a ``points3D.ply``: xyz [N, 3] float64 and rgb [N, 3] uint8 (N may be 0)."""
+    """Read a ``points3D.ply``: xyz [N, 3] float64 and rgb [N, 3] uint8 (N may be 0; grey without colours)."""
     cloud = trimesh.load(path, process=False)
     if isinstance(cloud, trimesh.PointCloud):
-        return np.asarray(cloud.vertices, np.float64), np.asarray(cloud.colors, np.uint8)[:, :3]
+        xyz = np.asarray(cloud.vertices, np.float64)
+        colors = np.asarray(cloud.colors, np.uint8)
+        rgb = colors[:, :3] if colors.ndim == 2 and len(colors) == len(xyz) else np.full((len(xyz), 3), 128, np.uint8)
+        return xyz, rgb
     if isinstance(cloud, trimesh.Scene) and not cloud.geometry:  # what trimesh makes of 0 vertices
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
     raise InputError(path, "not a point cloud PLY")

@@ -272,3 +272,21 @@ def test_point_anchor_needs_points(tmp_path):
     path.write_bytes(EMPTY_PLY)
     with pytest.raises(InputError, match="points3D.ply.*no sparse points"):
         PointAnchor.from_ply(path, 0.1, torch.device("cpu"))
+
+
+def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
+    points = _points_on_sphere(300, RADIUS).numpy() + CENTRE
+    ply = tmp_path / "points3D.ply"
+    ply.write_bytes(trimesh.exchange.ply.export_ply(trimesh.PointCloud(points), encoding="binary"))
+    cfg = coarse_cfg(iterations=60, render_test=False, resolution=20, hull_resolution=20, point_weight=0.5)
+    with pytest.raises(ValueError, match="point_weight > 0 needs the sparse points"):
+        run_coarse_sdf(scene_dir, cfg, tmp_path)
+    out = tmp_path / "anchored"
+    out.mkdir()
+    run_coarse_sdf(scene_dir, cfg, out, sparse_points=ply)
+    vol = read_sdf_h5(out / "sdf.h5")
+    model = load_model(out / "sdf.h5", out / "color.pt")
+    from stages.sdf.query import grid_sdf
+
+    f, _ = grid_sdf(model)(torch.as_tensor(points, dtype=torch.float32), False)
+    assert vol.config["point_weight"] == 0.5 and float(f.abs().mean()) < 0.5 * vol.geom.voxel_size

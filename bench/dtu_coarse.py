@@ -1,0 +1,154 @@
+"""Quality check of the coarse SDF on a real sparse-view scene: DTU, 5 training views at 1/4 resolution.
+
+Runs CoarseSDF + ExtractMesh through the pipeline (configs/dtu.yaml + configs/demo.yaml, CPU-sized overrides) once
+per variant, side by side on the same prepared scene:
+
+- ``plain``: the coarse stage as configured for synthetic scenes (view-dependent colour, unblurred grid, no anchor);
+- ``sparse_view``: configs/dtu.yaml's sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF
+  rendering, the sparse-point anchor).
+
+Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
+watertightness, and the distance from the SfM points (SparsePoints, inside the unit sphere) to the mesh: no
+ground-truth surface ships with the scene, and the triangulated points are the only 3D reference (the anchored
+variant trains on them, so for it this number is not held out). Writes a picture per variant (mesh shaded from the
+training cameras under the photos) to ``<workdir>/dtu_coarse_<variant>.png``.
+
+Usage: ``.venv/bin/python bench/dtu_coarse.py [--scene ../shared/data/dtu_scan24] [--workdir workdir]``
+Writes bench/results/dtu_coarse.md and bench/results/dtu_coarse.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT))
+
+# CPU budget: a 40^3 grid, 2000 iterations of 1024 rays (~3 min per variant on one core), sharpness to Voxurf's 205
+CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hull_resolution=96",
+       "coarse_sdf.inv_s_end=205", "coarse_sdf.checkpoint_every=500", "threads=1"]  # fmt: skip
+VARIANTS = {
+    "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0"],
+    "sparse_view": [],
+}
+
+
+def overrides_args(overrides: list[str]) -> list[str]:
+    return ["--config", "configs/dtu.yaml", "--config", "configs/demo.yaml", *sum((["--set", o] for o in overrides), [])]
+
+
+def stage_dirs(workdir: Path, scene: Path, overrides: list[str], task: str) -> dict[str, Path]:
+    """Stage name -> cached folder of the graph of ``task`` for these overrides."""
+    from pipeline.cli import build_parser, make_task, walk
+
+    args = build_parser().parse_args(["status", "--scene", str(scene), "--workdir", str(workdir), "--task", task,
+                                      *overrides_args(overrides)])  # fmt: skip
+    return {type(t).__name__: t.folder.root for t in walk(make_task(task, args))}
+
+
+def run_variant(workdir: Path, scene: Path, overrides: list[str]) -> float:
+    """Run CoarseSDF + ExtractMesh (and SparsePoints) through the pipeline; returns the wall time."""
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", "ExtractMesh", "--scene", str(scene), "--workdir", str(workdir),
+           *overrides_args(overrides)]  # fmt: skip
+    t = time.perf_counter()
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(cmd[:4] + ["SparsePoints"] + cmd[5:], cwd=ROOT, check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
+def sfm_distance(points_ply: Path, mesh_ply: Path) -> dict:
+    """Distances from the SfM points inside the unit sphere to the mesh surface (normalised units)."""
+    import open3d as o3d
+    import trimesh
+
+    from stages.sparse import load_points
+
+    xyz, _ = load_points(points_ply)
+    xyz = xyz[np.linalg.norm(xyz, axis=1) < 1.0].astype(np.float32)
+    mesh = trimesh.load(mesh_ply, process=False)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                     o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))  # fmt: skip
+    d = rc.compute_distance(o3d.core.Tensor(xyz)).numpy()
+    return {"n_points": int(len(d)), "median": float(np.median(d)), "mean": float(d.mean()),
+            "within_0.02": float((d < 0.02).mean())}  # fmt: skip
+
+
+def picture(scene_dir: Path, mesh_ply: Path, out: Path) -> None:
+    """The training photos over the mesh shaded from the same cameras, plus one held-out view."""
+    import cv2
+    import trimesh
+
+    from stages.report import shade_mesh
+    from stages.scene.model import Scene
+
+    scene = Scene.load(scene_dir)
+    views = scene.train_views + scene.test_views[:1]
+    shaded = shade_mesh(trimesh.load(mesh_ply, process=False), views)
+    cols = []
+    for v, s in zip(views, shaded):
+        h = 150
+        w = int(v.width * h / v.height)
+        photo = cv2.resize((v.load_rgb() * 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA)
+        cols.append(np.concatenate([photo, cv2.resize(s, (w, h), interpolation=cv2.INTER_AREA)], 0))
+    cv2.imwrite(str(out), cv2.cvtColor(np.concatenate(cols, 1), cv2.COLOR_RGB2BGR))
+
+
+def write_report(rows: dict) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "dtu_coarse.json").write_text(json.dumps(rows, indent=1))
+    lines = [
+        "# Coarse SDF on DTU scan24: 5 training views (25, 22, 28, 40, 44) at 1/4 resolution, 25 held-out views",
+        "",
+        "`.venv/bin/python bench/dtu_coarse.py` (CPU budget: " + ", ".join(CPU) + ")",
+        "",
+        "| variant | held-out PSNR | train PSNR | train s | faces | components | watertight | SfM pts median dist |"
+        " SfM pts < 0.02 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"| {name} | {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
+            f"| {r['components']} | {r['watertight']} | {r['sfm']['median']:.4f} | {r['sfm']['within_0.02']:.2f} |"
+        )
+    lines += ["", "Distances in normalised units (the object fits the unit sphere); the sparse_view variant is anchored",
+              "to the same SfM points, so its distance is not a held-out measure. Pictures: "
+              "`<workdir>/dtu_coarse_<variant>.png`."]  # fmt: skip
+    (RESULTS / "dtu_coarse.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default=str(ROOT.parent / "shared" / "data" / "dtu_scan24"), help="DTU scene folder")
+    ap.add_argument("--workdir", default=str(ROOT / "workdir"), help="pipeline artifact root")
+    args = ap.parse_args()
+    workdir, scene = Path(args.workdir), Path(args.scene)
+    rows = {}
+    for name, extra in VARIANTS.items():
+        overrides = CPU + extra
+        wall = run_variant(workdir, scene, overrides)
+        dirs = stage_dirs(workdir, scene, overrides, "ExtractMesh")
+        coarse = json.loads((dirs["CoarseSDF"] / "manifest.json").read_text())["figures"]
+        mesh = json.loads((dirs["ExtractMesh"] / "manifest.json").read_text())["figures"]
+        points_ply = stage_dirs(workdir, scene, overrides, "SparsePoints")["SparsePoints"] / "points3D.ply"
+        mesh_ply = dirs["ExtractMesh"] / "mesh.ply"
+        picture(dirs["PrepareScene"], mesh_ply, workdir / f"dtu_coarse_{name}.png")
+        rows[name] = {
+            "overrides": overrides, "wall_seconds": wall, "test_psnr": coarse["test_psnr"],
+            "train_psnr": coarse["final_psnr"], "train_seconds": coarse["train_seconds"], "faces": mesh["n_faces"],
+            "components": mesh["n_components"], "watertight": mesh["watertight"],
+            "sfm": sfm_distance(points_ply, mesh_ply),
+        }  # fmt: skip
+    write_report(rows)
+
+
+if __name__ == "__main__":
+    main()
