@@ -5,7 +5,7 @@ per variant, side by side on the same prepared scene:
 
 - ``plain``: the coarse stage as configured for synthetic scenes (view-dependent colour, unblurred grid, no anchor);
 - ``sparse_view``: configs/dtu.yaml's sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF
-  rendering, the sparse-point anchor).
+  rendering, the sparse-point anchor and its free-space term).
 
 Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
 watertightness, and the distance from the SfM points (SparsePoints, inside the unit sphere) to the mesh: no
@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT))
 CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hull_resolution=96",
        "coarse_sdf.inv_s_end=205", "coarse_sdf.checkpoint_every=500", "threads=1"]  # fmt: skip
 VARIANTS = {
-    "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0"],
+    "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0",
+              "coarse_sdf.free_space_weight=0"],
     "sparse_view": [],
 }
 

@@ -78,6 +78,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
   init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
   point_weight: 0.0      # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
+  free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-SfM-point segments; > 0 runs SparsePoints
 mesh:                   # ExtractMesh: marching cubes + largest-component cleaning (stages/sdf/config.py MeshConfig)
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)

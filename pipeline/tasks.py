@@ -69,8 +69,9 @@ class CoarseSDF(SceneStage):
 
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
-        if float((self.cfg.get("coarse_sdf") or {}).get("point_weight", 0.0)) > 0:
-            up["sparse"] = self.clone(SparsePoints)  # the sparse-point anchor's points
+        coarse = self.cfg.get("coarse_sdf") or {}
+        if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
+            up["sparse"] = self.clone(SparsePoints)  # the sparse-point anchor's points and observations
         return up
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:

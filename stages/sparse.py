@@ -332,6 +332,20 @@ def load_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     raise InputError(path, "not a point cloud PLY")
 
 
+def load_observations(colmap_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Every observation of the SparsePoints model: the point [M, 3] and the centre [M, 3] of the camera that saw it
+    (the segment between them crossed free space). Empty arrays for an empty model."""
+    if not (Path(colmap_dir) / "points3D.bin").exists():
+        raise InputError(colmap_dir, "no COLMAP model (points3D.bin) to read the observations from")
+    rec = pycolmap.Reconstruction(str(colmap_dir))
+    centres = {i: np.asarray(im.projection_center(), np.float64) for i, im in rec.images.items()}
+    pairs = [(p.xyz, centres[el.image_id]) for p in rec.points3D.values() for el in p.track.elements]
+    if not pairs:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    points, cams = (np.array(x, np.float64).reshape(-1, 3) for x in zip(*pairs))
+    return points, cams
+
+
 def run_sparse_points(
     scene_dir: Path,
     cfg: SparseConfig,

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 import trimesh
 
 from stages.common import InputError
@@ -82,7 +83,7 @@ def test_coarse_training_converges_to_the_sphere(scene_dir, tmp_path):
     assert img["rgb"].shape == (32, 32, 3) and (img["acc"] > 0.5).sum() > 50
 
 
-def test_sdf_outside_the_hull_never_moves(scene_dir):
+def test_sdf_far_outside_the_hull_never_moves(scene_dir):
     from stages.sdf.coarse import initial_model
     from stages.sdf.rays import PixelPool
     from stages.sdf.train import Trainer
@@ -90,7 +91,8 @@ def test_sdf_outside_the_hull_never_moves(scene_dir):
     scene = Scene.load(scene_dir)
     cfg = coarse_cfg(iterations=5, render_test=False)
     model, _ = initial_model(scene, cfg, torch.device("cpu"))
-    outside = (~model.hull).nonzero().squeeze(1)
+    ring = F.max_pool3d(model.hull.view(1, 1, *model.geom.shape).float(), 5, 1, 2).view(-1) > 0
+    outside = (~ring).nonzero().squeeze(1)  # beyond the 2-voxel ring around the hull that samples can read
     before = model.sdf.clone()
 
     def push_outside_down(model, it, rows, grad):  # a gradient that would grow a surface outside the hull
@@ -118,9 +120,9 @@ def test_smooth_render_renders_the_blur_of_the_raw_grid(scene_dir):
         trainer.step(it)
     assert not torch.equal(trainer.raw_sdf, raw0)  # Adam moves the raw grid ...
     blurred = G.blur_dense(trainer.raw_sdf, model.geom, G.gaussian_kernel(1.0))
-    inside = model.hull
+    inside = trainer.movable
     assert torch.allclose(model.sdf[inside], blurred[inside], atol=1e-6)  # ... and the model renders its blur
-    assert torch.equal(model.sdf[~inside], trainer.raw_sdf[~inside])
+    assert torch.equal(model.sdf[~trainer.movable], trainer.raw_sdf[~trainer.movable])
 
 
 def test_blur_dense_keeps_linear_fields_and_damps_noise():
@@ -264,6 +266,34 @@ def test_point_anchor_pulls_the_zero_level_onto_the_points():
     assert losses[-1] < 0.1 * model.geom.voxel_size  # ... and ends within a tenth of a voxel of them
 
 
+def test_free_space_term_carves_in_front_of_the_observed_points():
+    from stages.sdf.anchor import PointAnchor
+    from stages.sdf.optim import SparseAdam
+
+    model = _sphere_model(48, 0.6)  # the SDF's sphere is too big: the points lie on a radius-0.3 sphere
+    ends = _points_on_sphere(300, 0.3)
+    origins = 3.0 * ends / ends.norm(dim=-1, keepdim=True)  # each point seen from a camera straight outside it
+    anchor = PointAnchor(ends, 0.0, ends, origins, free_weight=1.0)
+    shell = 0.5 * ends / ends.norm(dim=-1, keepdim=True)  # on the free segments, inside the initial sphere
+    f0 = grid_sdf_values(model, shell)
+    opt = SparseAdam(model.sdf, 5e-3)
+    free = []
+    for it in range(200):
+        rows, grad = anchor(model, it, torch.zeros(0, dtype=torch.long), torch.zeros(0, 1))
+        free.append(anchor.last_free)
+        opt.step(rows, grad)
+    assert (f0 < 0).all() and free[0] > 0
+    assert free[-1] < 0.1 * free[0] and (grid_sdf_values(model, shell) > 0).float().mean() > 0.9
+    # the free segments stop short of the points: the anchor never pushes the points themselves outside
+    assert anchor.free_samples(model, 0).norm(dim=-1).min() > 0.3 + 2 * model.geom.voxel_size
+
+
+def grid_sdf_values(model, points: torch.Tensor) -> torch.Tensor:
+    from stages.sdf.query import grid_sdf
+
+    return grid_sdf(model)(points, False)[0]
+
+
 def test_point_anchor_needs_points(tmp_path):
     from stages.sdf.anchor import PointAnchor
     from stages.sparse import EMPTY_PLY
@@ -271,7 +301,7 @@ def test_point_anchor_needs_points(tmp_path):
     path = tmp_path / "points3D.ply"
     path.write_bytes(EMPTY_PLY)
     with pytest.raises(InputError, match="points3D.ply.*no sparse points"):
-        PointAnchor.from_ply(path, 0.1, torch.device("cpu"))
+        PointAnchor.from_sparse(path, 0.1, 0.0, torch.device("cpu"))
 
 
 def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
@@ -279,7 +309,7 @@ def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
     ply = tmp_path / "points3D.ply"
     ply.write_bytes(trimesh.exchange.ply.export_ply(trimesh.PointCloud(points), encoding="binary"))
     cfg = coarse_cfg(iterations=60, render_test=False, resolution=20, hull_resolution=20, point_weight=0.5)
-    with pytest.raises(ValueError, match="point_weight > 0 needs the sparse points"):
+    with pytest.raises(ValueError, match="need the sparse points"):
         run_coarse_sdf(scene_dir, cfg, tmp_path)
     out = tmp_path / "anchored"
     out.mkdir()

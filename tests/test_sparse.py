@@ -14,7 +14,8 @@ import trimesh
 from stages.common import InputError
 from stages.scene.demo import look_at
 from stages.scene.model import Scene, View
-from stages.sparse import SparseConfig, epipolar_matches, fundamental_matrix, load_points, run_sparse_points
+from stages.sparse import SparseConfig, epipolar_matches, fundamental_matrix, load_observations, load_points
+from stages.sparse import run_sparse_points
 
 
 def voxel_texture(points: np.ndarray, seed: int, cells: float = 14.0) -> np.ndarray:
@@ -175,3 +176,16 @@ def test_missing_image_is_input_error(tmp_path):
     out.mkdir()
     with pytest.raises(InputError, match="missing image"):
         run_sparse_points(tmp_path / "scene", SparseConfig(), out)
+
+
+def test_observations_pair_each_point_with_the_cameras_that_saw_it(textured_run):
+    scene, out, result = textured_run
+    points, centres = load_observations(out / "colmap")
+    xyz, _ = load_points(out / "points3D.ply")
+    assert len(points) == len(centres) >= 2 * result.num_points  # every kept point has a track of >= 2 views
+    gap = np.linalg.norm(points[:, None] - xyz[None], axis=-1)  # [M, N]; points3D.ply stores float32
+    assert gap.min(1).max() < 1e-5 and gap.min(0).max() < 1e-5  # the same points, each observed
+    cams = np.array([v.center for v in scene.train_views])
+    assert np.min(np.linalg.norm(centres[:, None] - cams[None], axis=-1), axis=1).max() < 1e-6
+    with pytest.raises(InputError, match="no COLMAP model"):
+        load_observations(out / "missing")

@@ -1,10 +1,13 @@
 """Sparse-point anchor of the SDF: the explicit SDF supervision of Geo-NeuS (Fu et al., NeurIPS 2022),
-``L_sp = mean_p |f(p)|`` over the triangulated SfM points (SparsePoints) inside the visual hull.
+``L_sp = mean_p |f(p)|`` over the triangulated SfM points (SparsePoints) inside the visual hull, and optionally the
+free-space term of depth-supervised radiance fields: every observation of a point says that the segment from the
+camera to the point crossed empty space, ``L_free = mean_x relu(voxel - f(x))`` at random points ``x`` of those
+segments (stopping a few voxels before the point).
 
 With a handful of views the photometric loss alone leaves the surface's depth ambiguous (a colour grid can paint the
-images on almost any surface inside the hull); the sparse points are where matching across views pins it down. The
-term is added to the SDF trainer's sparse gradient through its ``sdf_gradient`` hook, so it shares the Gaussian blur
-and the Adam update of the photometric gradient.
+images on almost any surface inside the hull, and the hull of 5 frame-filling views is a block); the sparse points are
+where matching across views pins it down. Both terms are added to the SDF trainer's sparse gradient through its
+``sdf_gradient`` hook, so they share the Gaussian blur and the Adam update of the photometric gradient.
 """
 from __future__ import annotations
 
@@ -19,30 +22,62 @@ from stages.common import InputError
 from stages.sdf.model import SDFModel
 from stages.sdf.query import grid_sdf, inside_hull, merge_rows
 from stages.sdf.train import SparseGather
-from stages.sparse import load_points
+from stages.sparse import load_observations, load_points
+
+
+FREE_SAMPLES = 4  # random points per camera-to-point segment and step
+FREE_MARGIN = 3.0  # the free segment stops this many voxels before the point
 
 
 class PointAnchor:
-    """``weight * mean |f(p)|`` over the points inside the grid's visual hull, as an SDF-table gradient.
+    """``weight * mean |f(p)| + free_weight * mean relu(voxel - f(x))`` as an SDF-table gradient, over the points
+    (and free-space samples) inside the grid's visual hull.
 
     Args:
         points: [P, 3] surface points (normalised scene coordinates).
-        weight: loss weight.
+        weight: weight of the point term.
+        free_ends: [M, 3] observed points and ``free_origins`` [M, 3] the centres of the cameras that observed them.
+        free_weight: weight of the free-space term (0 = off).
+        seed: seed of the free-space samples (drawn from ``seed + iteration``: a resumed run draws the same).
     """
 
-    def __init__(self, points: Tensor, weight: float):
+    def __init__(
+        self, points: Tensor, weight: float, free_ends: Optional[Tensor] = None, free_origins: Optional[Tensor] = None,
+        free_weight: float = 0.0, seed: int = 0,
+    ):  # fmt: skip
         self.points = points  # [P, 3]
         self.weight = weight
+        self.free_ends, self.free_origins = free_ends, free_origins  # [M, 3] each
+        self.free_weight = free_weight if free_ends is not None and len(free_ends) else 0.0
+        self.seed = seed
         self._gather: Optional[SparseGather] = None
         self.last_loss = 0.0  # mean |f(p)| of the last step (before the weight)
+        self.last_free = 0.0  # mean relu(voxel - f(x)) of the last step (before the weight)
 
     @classmethod
-    def from_ply(cls, path: Path, weight: float, device: torch.device) -> "PointAnchor":
-        """The points of a ``points3D.ply`` (SparsePoints); an empty file is an error (nothing to anchor to)."""
-        xyz, _ = load_points(path)
+    def from_sparse(
+        cls, ply: Path, weight: float, free_weight: float, device: torch.device, seed: int = 0
+    ) -> "PointAnchor":
+        """The points of a SparsePoints ``points3D.ply`` (and, for ``free_weight > 0``, the observations of the
+        COLMAP model in ``colmap/`` beside it); an empty file is an error (nothing to anchor to)."""
+        xyz, _ = load_points(ply)
         if len(xyz) == 0:
-            raise InputError(path, "no sparse points to anchor the SDF to (set coarse_sdf.point_weight=0)")
-        return cls(torch.as_tensor(np.asarray(xyz), dtype=torch.float32, device=device), weight)
+            raise InputError(ply, "no sparse points to anchor the SDF to (set coarse_sdf.point_weight=0)")
+        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        ends = origins = None
+        if free_weight > 0:
+            ends, origins = (t(a) for a in load_observations(Path(ply).parent / "colmap"))
+        return cls(t(xyz), weight, ends, origins, free_weight, seed)
+
+    def free_samples(self, model: SDFModel, it: int) -> Tensor:
+        """[S, 3] random points of the camera-to-point segments, short of the points, inside the hull."""
+        g = torch.Generator(device=self.points.device).manual_seed(self.seed + it)
+        seg = self.free_ends - self.free_origins  # [M, 3]
+        length = seg.norm(dim=-1, keepdim=True)  # [M, 1]
+        stop = (1 - FREE_MARGIN * model.geom.voxel_size / length).clamp(min=0)  # [M, 1] fraction where free ends
+        u = torch.rand(len(seg), FREE_SAMPLES, 1, generator=g, device=seg.device) * stop[:, None]  # [M, K, 1]
+        x = (self.free_origins[:, None] + u * seg[:, None]).reshape(-1, 3)
+        return x[inside_hull(model, x)]
 
     def _sparse_gather(self, model: SDFModel) -> SparseGather:
         if self._gather is None or self._gather.model is not model or len(self._gather.touched.mark) != len(model.sdf):
@@ -56,12 +91,14 @@ class PointAnchor:
     def __call__(self, model: SDFModel, it: int, rows: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
         """Add the anchor's gradient to the trainer's sparse SDF gradient ``rows [U]``, ``grad [U, 1]``."""
         pts = self.points[inside_hull(model, self.points)]
-        if len(pts) == 0:
+        free = self.free_samples(model, it) if self.free_weight else pts[:0]
+        if len(pts) + len(free) == 0:
             return rows, grad
         gather = self._sparse_gather(model)
-        f = grid_sdf(model, gather)(pts, False)[0]  # [P']
-        loss = f.abs().mean()
-        (self.weight * loss).backward()
-        self.last_loss = float(loss.detach())
+        f = grid_sdf(model, gather)(torch.cat([pts, free]), False)[0]  # [P' + S]
+        loss = f[: len(pts)].abs().mean() if len(pts) else f.sum() * 0
+        free_loss = torch.relu(model.geom.voxel_size - f[len(pts):]).mean() if len(free) else f.sum() * 0
+        (self.weight * loss + self.free_weight * free_loss).backward()
+        self.last_loss, self.last_free = float(loss.detach()), float(free_loss.detach())
         return merge_rows(torch.cat([rows, gather.sdf_rows]), torch.cat([grad, gather.sdf_leaf.grad]))
 

@@ -96,7 +96,8 @@ def run_coarse_sdf(
             (and ``checkpoint.pt`` while training: a second call on the same folder resumes from it).
         progress: progress callback.
         device: torch device (default CPU).
-        sparse_points: ``points3D.ply`` of SparsePoints, the anchor's points (needed when ``cfg.point_weight > 0``).
+        sparse_points: ``points3D.ply`` of SparsePoints, the anchor's points, with its ``colmap/`` model beside it
+            (needed when ``cfg.point_weight`` or ``cfg.free_space_weight`` is > 0).
 
     Returns:
         The run's key figures.
@@ -107,10 +108,10 @@ def run_coarse_sdf(
     model, from_masks = initial_model(scene, cfg, device)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
     anchor = None
-    if cfg.point_weight > 0:
+    if cfg.point_weight > 0 or cfg.free_space_weight > 0:
         if sparse_points is None:
-            raise ValueError("coarse_sdf.point_weight > 0 needs the sparse points (points3D.ply)")
-        anchor = PointAnchor.from_ply(sparse_points, cfg.point_weight, device)
+            raise ValueError("coarse_sdf.point_weight / free_space_weight > 0 need the sparse points (points3D.ply)")
+        anchor = PointAnchor.from_sparse(sparse_points, cfg.point_weight, cfg.free_space_weight, device, cfg.seed)
         logger.info("sparse-point anchor: %d of %d points inside the visual hull, weight %g",
                     anchor.n_inside(model), len(anchor.points), cfg.point_weight)  # fmt: skip
     trainer = Trainer(model, pool, cfg, scene.background_rgb, sdf_gradient=anchor)

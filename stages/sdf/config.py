@@ -58,6 +58,7 @@ class CoarseSDFConfig(SDFTrainConfig):
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
     point_weight: float = 0.0  # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
+    free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-SfM-point segments; > 0 runs SparsePoints
 
 
 @dataclass

@@ -27,6 +27,7 @@ from stages.sdf.rays import PixelPool, RayBatch
 from stages.sdf.render import RenderSettings, render_rays, render_sdf
 
 CHECKPOINT = "checkpoint.pt"
+MOVABLE_RING = 2  # voxels around the visual hull whose SDF is trained (samples in its 1-voxel ring read 1 further)
 LOG_FIELDS = [
     "iteration", "loss", "rgb", "mask", "normal", "eikonal", "tv_sdf", "inv_s", "psnr", "samples_per_ray",
     "lr_factor", "seconds",
@@ -121,6 +122,9 @@ class Trainer:
     def _reset_grid_state(self, raw_sdf: Optional[torch.Tensor] = None) -> None:
         """Fresh optimisers and gather for the model's current grid; ``raw_sdf`` [V, 1]: the grid behind the
         rendered one (``smooth_render``; default: the model's SDF)."""
+        # the rows a sample can read: hull points, the one-voxel ring of occupancy around them and its stencils
+        hull = self.model.hull.view(1, 1, *self.model.geom.shape).float()
+        self.movable = F.max_pool3d(hull, 2 * MOVABLE_RING + 1, 1, MOVABLE_RING).view(-1) > 0  # [V]
         # smooth_render: Adam moves ``raw_sdf``; the model's (rendered, saved) SDF is its blur, refreshed every step
         self.raw_sdf = None
         if self.cfg.smooth_render:
@@ -135,10 +139,10 @@ class Trainer:
         self.occupancy: Optional[torch.Tensor] = None
 
     def _render_raw(self) -> None:
-        """The rendered SDF = blur of the raw grid inside the hull (outside it the frozen raw values)."""
+        """The rendered SDF = blur of the raw grid where samples read it (elsewhere the frozen raw values)."""
         m = self.model
         blurred = G.blur_dense(self.raw_sdf, m.geom, self.smooth_kernel)
-        m.sdf.copy_(torch.where(m.hull[:, None], blurred, self.raw_sdf))
+        m.sdf.copy_(torch.where(self.movable[:, None], blurred, self.raw_sdf))
 
     def regrid(self, geom: G.GridGeometry) -> None:
         """Progressive upsampling: resample the SDF, feature and hull tables to ``geom``; optimiser moments reset."""
@@ -216,10 +220,10 @@ class Trainer:
                 sdf_rows, sdf_grad = self.sdf_gradient(model, it, sdf_rows, sdf_grad)
             if self.smooth_kernel is not None:
                 sdf_rows, sdf_grad = G.smooth_sparse(model.geom, sdf_rows, sdf_grad, self.smooth_kernel)
-            # outside the visual hull the SDF stays at its positive initial value: the blur and the stencils reach
-            # there, but nothing is rendered there, so a surface it grew would be in the mesh and in no image
-            inside = model.hull[sdf_rows]
-            sdf_rows, sdf_grad = sdf_rows[inside], sdf_grad[inside]
+            # far outside the visual hull the SDF stays at its positive initial value: the blur and the stencils
+            # reach there, but no sample reads it, so a surface grown there would be in the mesh and in no image
+            movable = self.movable[sdf_rows]
+            sdf_rows, sdf_grad = sdf_rows[movable], sdf_grad[movable]
             self.sdf_opt.step(sdf_rows, sdf_grad, lr)
             if self.raw_sdf is not None:
                 self._render_raw()
