@@ -251,24 +251,17 @@ def test_point_anchor_gradient_matches_finite_differences():
 
 def test_point_anchor_pulls_the_zero_level_onto_the_points():
     from stages.sdf.anchor import PointAnchor
-    from stages.sdf.optim import SparseAdam
 
     model = _sphere_model(24, 0.35)
     points = _points_on_sphere(400, 0.5)
     anchor = PointAnchor(points, weight=1.0)
-    opt = SparseAdam(model.sdf, 5e-3)
-    losses = []
-    for it in range(300):
-        rows, grad = anchor(model, it, torch.zeros(0, dtype=torch.long), torch.zeros(0, 1))
-        losses.append(anchor.last_loss)
-        opt.step(rows, grad)
+    losses = [terms[0] for terms in optimise_anchor(model, anchor, 300)]
     assert losses[0] > 0.14  # the zero level starts 0.15 inside the points
     assert losses[-1] < 0.1 * model.geom.voxel_size  # ... and ends within a tenth of a voxel of them
 
 
 def test_free_space_term_carves_in_front_of_the_observed_points():
     from stages.sdf.anchor import PointAnchor
-    from stages.sdf.optim import SparseAdam
 
     model = _sphere_model(48, 0.6)  # the SDF's sphere is too big: the points lie on a radius-0.3 sphere
     ends = _points_on_sphere(300, 0.3)
@@ -276,16 +269,24 @@ def test_free_space_term_carves_in_front_of_the_observed_points():
     anchor = PointAnchor(ends, 0.0, ends, origins, free_weight=1.0)
     shell = 0.5 * ends / ends.norm(dim=-1, keepdim=True)  # on the free segments, inside the initial sphere
     f0 = grid_sdf_values(model, shell)
-    opt = SparseAdam(model.sdf, 5e-3)
-    free = []
-    for it in range(200):
-        rows, grad = anchor(model, it, torch.zeros(0, dtype=torch.long), torch.zeros(0, 1))
-        free.append(anchor.last_free)
-        opt.step(rows, grad)
+    free = [terms[1] for terms in optimise_anchor(model, anchor, 200)]
     assert (f0 < 0).all() and free[0] > 0
     assert free[-1] < 0.1 * free[0] and (grid_sdf_values(model, shell) > 0).float().mean() > 0.9
     # the free segments stop short of the points: the anchor never pushes the points themselves outside
     assert anchor.free_samples(model, 0).norm(dim=-1).min() > 0.3 + 2 * model.geom.voxel_size
+
+
+def optimise_anchor(model, anchor, steps: int) -> list[tuple[float, float]]:
+    """Adam on the SDF table with the anchor's gradient alone; (point term, free-space term) of every step."""
+    from stages.sdf.optim import SparseAdam
+
+    opt = SparseAdam(model.sdf, 5e-3)
+    terms = []
+    for it in range(steps):
+        rows, grad = anchor(model, it, torch.zeros(0, dtype=torch.long), torch.zeros(0, 1))
+        terms.append((anchor.last_loss, anchor.last_free))
+        opt.step(rows, grad)
+    return terms
 
 
 def grid_sdf_values(model, points: torch.Tensor) -> torch.Tensor:
