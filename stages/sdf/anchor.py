@@ -62,7 +62,8 @@ class PointAnchor:
         COLMAP model in ``colmap/`` beside it); an empty file is an error (nothing to anchor to)."""
         xyz, _ = load_points(ply)
         if len(xyz) == 0:
-            raise InputError(ply, "no sparse points to anchor the SDF to (set coarse_sdf.point_weight=0)")
+            raise InputError(ply, "no sparse points to anchor the SDF to (set coarse_sdf.point_weight and "
+                                  "free_space_weight to 0)")
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
         ends = origins = None
         if free_weight > 0:
