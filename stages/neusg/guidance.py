@@ -48,11 +48,6 @@ class Guidance:
         self.windows: dict[str, list[dict[str, float]]] = {"sdf": [], "gaussian": []}  # per-step terms, per side
         self._gather: Optional[SparseGather] = None
 
-    def _sparse_gather(self, model: SDFModel) -> SparseGather:
-        if self._gather is None or self._gather.model is not model or len(self._gather.touched.mark) != len(model.sdf):
-            self._gather = SparseGather(model)
-        return self._gather
-
     # -- SDF side: an extra gradient on the grid rows the Gaussian centres read ------------------------------------
     def sdf_gradient(self, model: SDFModel, it: int, rows: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
         """Add the gradient of ``w_pt L_pt + w_align L_align`` w.r.t. the SDF table (Gaussians fixed) to the SDF
@@ -71,7 +66,7 @@ class Guidance:
             idx = idx[pick]
         if len(idx) == 0 or not (w_pt or w_align):
             return rows, grad
-        gather = self._sparse_gather(model)
+        gather = self._gather = SparseGather.for_model(self._gather, model)
         means = g.means.detach()[idx]
         if w_align:
             terms = guidance_losses(means, g.scales.detach()[idx], g.params["quats"].detach()[idx],

@@ -19,7 +19,6 @@ from stages.gaussians.rasterize import quat_to_rotmat
 from stages.sdf.query import SDFFn
 
 
-
 def _mean(x: Tensor) -> Tensor:
     """Mean that is 0 (and keeps the graph) for an empty tensor."""
     return x.sum() / max(x.numel(), 1)

@@ -24,7 +24,6 @@ from stages.sdf.query import grid_sdf, inside_hull, merge_rows
 from stages.sdf.train import SparseGather
 from stages.sparse import load_observations, load_points
 
-
 FREE_SAMPLES = 4  # random points per camera-to-point segment and step
 FREE_MARGIN = 3.0  # the free segment stops this many voxels before the point
 
@@ -80,11 +79,6 @@ class PointAnchor:
         x = (self.free_origins[:, None] + u * seg[:, None]).reshape(-1, 3)
         return x[inside_hull(model, x)]
 
-    def _sparse_gather(self, model: SDFModel) -> SparseGather:
-        if self._gather is None or self._gather.model is not model or len(self._gather.touched.mark) != len(model.sdf):
-            self._gather = SparseGather(model)
-        return self._gather
-
     def n_inside(self, model: SDFModel) -> int:
         """Points that take part (inside the grid and its visual hull)."""
         return int(inside_hull(model, self.points).sum())
@@ -95,11 +89,10 @@ class PointAnchor:
         free = self.free_samples(model, it) if self.free_weight else pts[:0]
         if len(pts) + len(free) == 0:
             return rows, grad
-        gather = self._sparse_gather(model)
+        gather = self._gather = SparseGather.for_model(self._gather, model)
         f = grid_sdf(model, gather)(torch.cat([pts, free]), False)[0]  # [P' + S]
         loss = f[: len(pts)].abs().mean() if len(pts) else f.sum() * 0
         free_loss = torch.relu(model.geom.voxel_size - f[len(pts):]).mean() if len(free) else f.sum() * 0
         (self.weight * loss + self.free_weight * free_loss).backward()
         self.last_loss, self.last_free = float(loss.detach()), float(free_loss.detach())
         return merge_rows(torch.cat([rows, gather.sdf_rows]), torch.cat([grad, gather.sdf_leaf.grad]))
-

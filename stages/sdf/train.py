@@ -54,6 +54,13 @@ class SparseGather:
         self.feat_leaf = self.model.features.index_select(0, self.feat_rows).requires_grad_()
         return G.gather(self.sdf_leaf[:, 0], local), G.gather(self.feat_leaf, local8)
 
+    @classmethod
+    def for_model(cls, previous: Optional["SparseGather"], model: SDFModel) -> "SparseGather":
+        """``previous`` while it still fits ``model`` (same model, same grid size), else a new gather."""
+        if previous is not None and previous.model is model and len(previous.touched.mark) == len(model.sdf):
+            return previous
+        return cls(model)
+
     def sdf_position(self, rows: torch.Tensor) -> torch.Tensor:
         """Positions in ``sdf_rows`` of some of its rows."""
         return self.touched.remap[rows]
