@@ -4,13 +4,14 @@ Runs CoarseSDF + ExtractMesh through the pipeline (configs/dtu.yaml + configs/de
 per variant, side by side on the same prepared scene:
 
 - ``plain``: the coarse stage as configured for synthetic scenes (view-dependent colour, unblurred grid, no anchor);
-- ``sparse_view``: configs/dtu.yaml's sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF
-  rendering, the sparse-point anchor and its free-space term).
+- ``sfm_anchor``: the sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF rendering) with
+  the anchor and its free-space term on the SfM points of SparsePoints;
+- ``stereo_anchor``: configs/dtu.yaml as shipped: the same, anchored to the plane-sweep points of StereoPoints.
 
 Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
-watertightness, and the distance from the SfM points (SparsePoints, inside the unit sphere) to the mesh: no
-ground-truth surface ships with the scene, and the triangulated points are the only 3D reference (the anchored
-variant trains on them, so for it this number is not held out). Writes a picture per variant (mesh shaded from the
+watertightness, and the distance to the mesh from two point sets (inside the unit sphere): the SfM points
+(SparsePoints) and the stereo points (StereoPoints). No ground-truth surface ships with the scene, and these are the
+only 3D references; a variant anchored to one set trains on it, so only the other set is held out for it. Writes a picture per variant (mesh shaded from the
 training cameras under the photos) to ``<workdir>/dtu_coarse_<variant>.png``.
 
 Usage: ``.venv/bin/python bench/dtu_coarse.py [--scene ../shared/data/dtu_scan24] [--workdir workdir]``
@@ -37,8 +38,10 @@ CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hul
 VARIANTS = {
     "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0",
               "coarse_sdf.free_space_weight=0"],
-    "sparse_view": [],
+    "sfm_anchor": ["coarse_sdf.anchor_points=sparse"],
+    "stereo_anchor": [],
 }
+REFERENCES = {"sfm": "SparsePoints", "stereo": "StereoPoints"}  # point set -> the stage that makes it
 
 
 def overrides_args(overrides: list[str]) -> list[str]:
@@ -55,17 +58,18 @@ def stage_dirs(workdir: Path, scene: Path, overrides: list[str], task: str) -> d
 
 
 def run_variant(workdir: Path, scene: Path, overrides: list[str]) -> float:
-    """Run CoarseSDF + ExtractMesh (and SparsePoints) through the pipeline; returns the wall time."""
+    """Run CoarseSDF + ExtractMesh (and both point stages) through the pipeline; returns the wall time."""
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "ExtractMesh", "--scene", str(scene), "--workdir", str(workdir),
            *overrides_args(overrides)]  # fmt: skip
     t = time.perf_counter()
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
-    subprocess.run(cmd[:4] + ["SparsePoints"] + cmd[5:], cwd=ROOT, check=True, capture_output=True)
+    for stage in REFERENCES.values():
+        subprocess.run(cmd[:4] + [stage] + cmd[5:], cwd=ROOT, check=True, capture_output=True)
     return time.perf_counter() - t
 
 
-def sfm_distance(points_ply: Path, mesh_ply: Path) -> dict:
-    """Distances from the SfM points inside the unit sphere to the mesh surface (normalised units)."""
+def point_distance(points_ply: Path, mesh_ply: Path) -> dict:
+    """Distances from the points inside the unit sphere to the mesh surface (normalised units)."""
     import open3d as o3d
     import trimesh
 
@@ -111,17 +115,18 @@ def write_report(rows: dict) -> None:
         "`.venv/bin/python bench/dtu_coarse.py` (CPU budget: " + ", ".join(CPU) + ")",
         "",
         "| variant | held-out PSNR | train PSNR | train s | faces | components | watertight | SfM pts median dist |"
-        " SfM pts < 0.02 |",
-        "|---|---|---|---|---|---|---|---|---|",
+        " SfM pts < 0.02 | stereo pts median dist | stereo pts < 0.02 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
+        dist = " | ".join(f"{r[k]['median']:.4f} | {r[k]['within_0.02']:.2f}" for k in REFERENCES)
         lines.append(
             f"| {name} | {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
-            f"| {r['components']} | {r['watertight']} | {r['sfm']['median']:.4f} | {r['sfm']['within_0.02']:.2f} |"
+            f"| {r['components']} | {r['watertight']} | {dist} |"
         )
-    lines += ["", "Distances in normalised units (the object fits the unit sphere); the sparse_view variant is anchored",
-              "to the same SfM points, so its distance is not a held-out measure. Pictures: "
-              "`<workdir>/dtu_coarse_<variant>.png`."]  # fmt: skip
+    lines += ["", "Distances in normalised units (the object fits the unit sphere; the grid's voxel is about 0.05). A",
+              "variant anchored to a point set trains on it: for sfm_anchor only the stereo distance is held out, for",
+              "stereo_anchor only the SfM distance. Pictures: `<workdir>/dtu_coarse_<variant>.png`."]  # fmt: skip
     (RESULTS / "dtu_coarse.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -139,15 +144,16 @@ def main() -> None:
         dirs = stage_dirs(workdir, scene, overrides, "ExtractMesh")
         coarse = json.loads((dirs["CoarseSDF"] / "manifest.json").read_text())["figures"]
         mesh = json.loads((dirs["ExtractMesh"] / "manifest.json").read_text())["figures"]
-        points_ply = stage_dirs(workdir, scene, overrides, "SparsePoints")["SparsePoints"] / "points3D.ply"
         mesh_ply = dirs["ExtractMesh"] / "mesh.ply"
         picture(dirs["PrepareScene"], mesh_ply, workdir / f"dtu_coarse_{name}.png")
         rows[name] = {
             "overrides": overrides, "wall_seconds": wall, "test_psnr": coarse["test_psnr"],
             "train_psnr": coarse["final_psnr"], "train_seconds": coarse["train_seconds"], "faces": mesh["n_faces"],
             "components": mesh["n_components"], "watertight": mesh["watertight"],
-            "sfm": sfm_distance(points_ply, mesh_ply),
         }  # fmt: skip
+        for key, stage in REFERENCES.items():
+            points_ply = stage_dirs(workdir, scene, overrides, stage)[stage] / "points3D.ply"
+            rows[name][key] = point_distance(points_ply, mesh_ply)
     write_report(rows)
 
 

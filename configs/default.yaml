@@ -37,6 +37,19 @@ sparse:                 # SparsePoints: pycolmap SIFT + matching + triangulation
   min_track_length: 2   # minimum number of images observing a kept point (2 keeps two-view tracks)
   seed: 0               # RANSAC / triangulation random seed (deterministic output)
 
+stereo:                 # StereoPoints: plane-sweep multi-view stereo with known poses + consistency fusion (stages/stereo.py)
+  depth_planes: 192     # planes per view and normal, uniform in inverse depth over the scene bbox
+  slants: 4             # tilted plane normals swept besides the fronto-parallel one (0: fronto-parallel only)
+  slant_angle: 40.0     # degrees between the tilted normals and the optical axis
+  window: 7             # NCC window side in pixels (odd)
+  sources: 2            # source views per reference view: those with the closest viewing direction
+  max_source_angle: 60.0  # degrees; views whose optical axis is further from the reference's are not used
+  min_ncc: 0.3          # minimum mean NCC over the sources for a depth to be kept
+  min_consistent: 1     # other views whose depth maps must agree with a kept depth
+  max_reproj_error: 1.5 # forward-backward reprojection error (pixels) of an agreeing view
+  max_depth_error: 0.01 # relative depth difference of an agreeing view
+  plane_chunk: 16       # planes warped at once (memory: chunk x H x W floats per buffer)
+
 coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/config.py CoarseSDFConfig)
   iterations: 10000      # training iterations
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
@@ -77,8 +90,10 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
   init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
-  point_weight: 0.0      # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
-  free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-SfM-point segments; > 0 runs SparsePoints
+  point_weight: 0.0      # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
+  free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments (> 0 runs it too)
+  anchor_points: sparse  # anchor points: sparse (SfM points, SparsePoints) | stereo (plane-sweep MVS, StereoPoints)
+  anchor_batch: 8192     # anchor points and observations drawn per step
 mesh:                   # ExtractMesh: marching cubes + largest-component cleaning (stages/sdf/config.py MeshConfig)
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)

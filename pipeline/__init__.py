@@ -33,6 +33,7 @@ from pipeline.tasks import (  # noqa: E402
     RenderNovelViews,
     SamplePoints,
     SparsePoints,
+    StereoPoints,
     TrainGaussians,
 )
 from pipeline.workflows import Ablation, Evaluate, GaussiansOnly, SDFOnly, SurfaceSplatCycle  # noqa: E402
@@ -42,5 +43,5 @@ logger = logging.getLogger("pipeline")
 __all__ = [
     "Ablation", "Batch", "CoarseSDF", "Evaluate", "ExpandPoses", "ExtractMesh", "FineSDF", "GaussianMesh",
     "GaussiansOnly", "NeuSG", "PrepareScene", "RenderNovelViews", "SDFOnly", "SamplePoints", "SparsePoints",
-    "SurfaceSplatCycle", "TrainGaussians",
+    "StereoPoints", "SurfaceSplatCycle", "TrainGaussians",
 ]

@@ -24,6 +24,7 @@ SECTIONS: dict[str, str] = {
     "scene": "stages.scene.config:SceneConfig",
     "demo": "stages.scene.config:DemoSceneConfig",
     "sparse": "stages.sparse:SparseConfig",
+    "stereo": "stages.stereo:StereoConfig",
     "coarse_sdf": "stages.sdf.config:CoarseSDFConfig",
     "mesh": "stages.sdf.config:MeshConfig",
     "fine_sdf": "stages.sdf.config:FineSDFConfig",

@@ -54,11 +54,24 @@ class SparsePoints(SceneStage):
     """pycolmap SIFT + exhaustive matching + triangulation with the known cameras -> points3D.ply."""
 
     sections = ("sparse",)
+    version = "2"  # 2: observations.npz
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.sparse import run_sparse_points
 
         return run_sparse_points(self.scene_dir, self.typed("sparse"), out_dir, progress)
+
+
+class StereoPoints(SceneStage):
+    """Plane-sweep stereo on the training views with the known cameras + consistency fusion -> points3D.ply."""
+
+    sections = ("stereo",)
+    gpu = True
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.stereo import run_stereo_points
+
+        return run_stereo_points(self.scene_dir, self.typed("stereo"), out_dir, progress, device=self.device)
 
 
 class CoarseSDF(SceneStage):
@@ -69,17 +82,18 @@ class CoarseSDF(SceneStage):
 
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
-        coarse = self.cfg.get("coarse_sdf") or {}
+        coarse = self.cfg.get("coarse_sdf") or {}  # raw values: scheduling never imports the stage's modules
         if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
-            up["sparse"] = self.clone(SparsePoints)  # the sparse-point anchor's points and observations
+            stereo = coarse.get("anchor_points", "sparse") == "stereo"
+            up["anchor"] = self.clone(StereoPoints if stereo else SparsePoints)  # the anchor's points, observations
         return up
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.sdf.coarse import run_coarse_sdf
 
-        points = self.inp("sparse") / "points3D.ply" if "sparse" in self.upstream() else None
+        points = self.inp("anchor") / "points3D.ply" if "anchor" in self.upstream() else None
         return run_coarse_sdf(
-            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, sparse_points=points
+            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, anchor_points=points
         )
 
 

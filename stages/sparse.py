@@ -8,6 +8,7 @@ initialisation (``SamplePoints``).
 Writes into ``out_dir``::
 
     points3D.ply     xyz + rgb (uint8) of the filtered points, possibly empty (0 vertices) on textureless input
+    observations.npz every (point, camera centre) pair of the tracks: the free-space rays of the SDF anchor
     colmap/          the COLMAP model (cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin)
     database.db      the COLMAP database (features, matches)
 """
@@ -306,16 +307,21 @@ EMPTY_PLY = (
 )
 
 
+def write_point_cloud(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Write a ``points3D.ply``: xyz [N, 3] float, rgb [N, 3] uint8 (as rgba; zero vertices allowed)."""
+    if len(xyz) == 0:
+        path.write_bytes(EMPTY_PLY)
+        return
+    cloud = trimesh.PointCloud(xyz, colors=np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1))
+    path.write_bytes(trimesh.exchange.ply.export_ply(cloud, encoding="binary"))
+
+
 def write_points(rec: pycolmap.Reconstruction, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Write ``points3D.ply`` (xyz float, rgba uint8; zero vertices allowed). Returns xyz [N, 3] and rgb [N, 3]."""
+    """Write the points of a reconstruction as ``points3D.ply``. Returns xyz [N, 3] and rgb [N, 3]."""
     points = list(rec.points3D.values())
     xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)  # [N, 3]
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)  # [N, 3]
-    if len(xyz) == 0:
-        path.write_bytes(EMPTY_PLY)
-        return xyz, rgb
-    cloud = trimesh.PointCloud(xyz, colors=np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1))
-    path.write_bytes(trimesh.exchange.ply.export_ply(cloud, encoding="binary"))
+    write_point_cloud(path, xyz, rgb)
     return xyz, rgb
 
 
@@ -332,18 +338,32 @@ def load_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     raise InputError(path, "not a point cloud PLY")
 
 
-def load_observations(colmap_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Every observation of the SparsePoints model: the point [M, 3] and the centre [M, 3] of the camera that saw it
-    (the segment between them crossed free space). Empty arrays for an empty model."""
-    if not (Path(colmap_dir) / "points3D.bin").exists():
-        raise InputError(colmap_dir, "no COLMAP model (points3D.bin) to read the observations from")
-    rec = pycolmap.Reconstruction(str(colmap_dir))
+def model_observations(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
+    """Every observation of a reconstruction: the point [M, 3] and the centre [M, 3] of the camera that saw it."""
     centres = {i: np.asarray(im.projection_center(), np.float64) for i, im in rec.images.items()}
     pairs = [(p.xyz, centres[el.image_id]) for p in rec.points3D.values() for el in p.track.elements]
     if not pairs:
         return np.zeros((0, 3)), np.zeros((0, 3))
     points, cams = (np.array(x, np.float64).reshape(-1, 3) for x in zip(*pairs))
     return points, cams
+
+
+def write_observations(path: Path, points: np.ndarray, centres: np.ndarray) -> None:
+    """Write ``observations.npz``: observed points [M, 3] and the centres [M, 3] of the cameras that observed them
+    (each segment between the two crossed free space)."""
+    np.savez(path, points=np.asarray(points, np.float32).reshape(-1, 3), centres=np.asarray(centres, np.float32).reshape(-1, 3))
+
+
+def load_observations(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read an ``observations.npz`` of SparsePoints or StereoPoints: points [M, 3] and camera centres [M, 3]."""
+    try:
+        with np.load(path) as z:
+            points, centres = z["points"], z["centres"]
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(path, f"not an observations file (points, centres): {e}") from e
+    if points.shape != centres.shape or points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(path, f"points {points.shape} and centres {centres.shape} must both be [M, 3]")
+    return points.astype(np.float64), centres.astype(np.float64)
 
 
 def run_sparse_points(
@@ -402,6 +422,7 @@ def run_sparse_points(
                 status = "too few matches: no point survived triangulation and filtering"
         rec.write_binary(model_dir)
     xyz, _ = write_points(rec, out_dir / "points3D.ply")
+    write_observations(out_dir / "observations.npz", *model_observations(rec))
     if status != "ok":
         logger.warning("SparsePoints on %s: %s; writing an empty point cloud", scene.name, status)
     tracks = [p.track.length() for p in rec.points3D.values()]

@@ -122,12 +122,15 @@ def test_ablation_table_has_every_row(one_cycle: Path) -> None:
             assert float(rows[label]["chamfer"]) > 0, label
 
 
-def test_coarse_sdf_needs_sparse_points_only_with_the_anchor(tmp_path: Path) -> None:
+def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> None:
     import pipeline
 
     plain = pipeline.CoarseSDF(scene="demo", config="configs/tiny.yaml", workdir=str(tmp_path))
     anchored = pipeline.CoarseSDF(scene="demo", config="configs/tiny.yaml", set="coarse_sdf.point_weight=0.1",
                                   workdir=str(tmp_path))  # fmt: skip
+    stereo = pipeline.CoarseSDF(scene="demo", config="configs/tiny.yaml", workdir=str(tmp_path),
+                                set="coarse_sdf.free_space_weight=0.1 coarse_sdf.anchor_points=stereo")  # fmt: skip
     assert set(plain.upstream()) == {"scene"}
-    assert set(anchored.upstream()) == {"scene", "sparse"}
-    assert anchored.signature != plain.signature
+    assert isinstance(anchored.upstream()["anchor"], pipeline.SparsePoints)
+    assert isinstance(stereo.upstream()["anchor"], pipeline.StereoPoints)
+    assert len({plain.signature, anchored.signature, stereo.signature}) == 3

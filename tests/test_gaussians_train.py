@@ -77,7 +77,7 @@ def test_training_reduces_loss_and_densifies(scene, tmp_path):
     before, _ = trainer.evaluate(s.train_views)
     sizes = [trainer.step()["n_gaussians"] for _ in range(80)]
     after, _ = trainer.evaluate(s.train_views)
-    assert after > before + 3.0
+    assert after > before + 3.0, (before, after)
     assert sizes[-1] > 20 and trainer.sh_degree == 1
 
 

@@ -254,7 +254,7 @@ def test_point_anchor_pulls_the_zero_level_onto_the_points():
 
     model = _sphere_model(24, 0.35)
     points = _points_on_sphere(400, 0.5)
-    anchor = PointAnchor(points, weight=1.0)
+    anchor = PointAnchor(points, weight=1.0, batch=64)  # a fresh batch of 64 of the 400 points every step
     losses = [terms[0] for terms in optimise_anchor(model, anchor, 300)]
     assert losses[0] > 0.14  # the zero level starts 0.15 inside the points
     assert losses[-1] < 0.1 * model.geom.voxel_size  # ... and ends within a tenth of a voxel of them
@@ -273,7 +273,7 @@ def test_free_space_term_carves_in_front_of_the_observed_points():
     assert (f0 < 0).all() and free[0] > 0
     assert free[-1] < 0.1 * free[0] and (grid_sdf_values(model, shell) > 0).float().mean() > 0.9
     # the free segments stop short of the points: the anchor never pushes the points themselves outside
-    assert anchor.free_samples(model, 0).norm(dim=-1).min() > 0.3 + 2 * model.geom.voxel_size
+    assert anchor.free_samples(model, torch.Generator().manual_seed(0)).norm(dim=-1).min() > 0.3 + 2 * model.geom.voxel_size
 
 
 def optimise_anchor(model, anchor, steps: int) -> list[tuple[float, float]]:
@@ -301,8 +301,8 @@ def test_point_anchor_needs_points(tmp_path):
 
     path = tmp_path / "points3D.ply"
     path.write_bytes(EMPTY_PLY)
-    with pytest.raises(InputError, match="points3D.ply.*no sparse points"):
-        PointAnchor.from_sparse(path, 0.1, 0.0, torch.device("cpu"))
+    with pytest.raises(InputError, match="points3D.ply.*no points"):
+        PointAnchor.from_points(path, 0.1, 0.0, torch.device("cpu"))
 
 
 def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
@@ -310,11 +310,11 @@ def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
     ply = tmp_path / "points3D.ply"
     ply.write_bytes(trimesh.exchange.ply.export_ply(trimesh.PointCloud(points), encoding="binary"))
     cfg = coarse_cfg(iterations=60, render_test=False, resolution=20, hull_resolution=20, point_weight=0.5)
-    with pytest.raises(ValueError, match="need the sparse points"):
+    with pytest.raises(ValueError, match="need the anchor points"):
         run_coarse_sdf(scene_dir, cfg, tmp_path)
     out = tmp_path / "anchored"
     out.mkdir()
-    run_coarse_sdf(scene_dir, cfg, out, sparse_points=ply)
+    run_coarse_sdf(scene_dir, cfg, out, anchor_points=ply)
     vol = read_sdf_h5(out / "sdf.h5")
     model = load_model(out / "sdf.h5", out / "color.pt")
     from stages.sdf.query import grid_sdf

@@ -1,12 +1,13 @@
-"""Sparse-point anchor of the SDF: the explicit SDF supervision of Geo-NeuS (Fu et al., NeurIPS 2022),
-``L_sp = mean_p |f(p)|`` over the triangulated SfM points (SparsePoints) inside the visual hull, and optionally the
+"""Point anchor of the SDF: the explicit SDF supervision of Geo-NeuS (Fu et al., NeurIPS 2022),
+``L_sp = mean_p |f(p)|`` over matched surface points inside the visual hull (the triangulated SfM points of
+SparsePoints, or the fused multi-view-stereo depth of StereoPoints), and optionally the
 free-space term of depth-supervised radiance fields: every observation of a point says that the segment from the
 camera to the point crossed empty space, ``L_free = mean_x relu(voxel - f(x))`` at random points ``x`` of those
 segments (stopping a few voxels before the point).
 
 With a handful of views the photometric loss alone leaves the surface's depth ambiguous (a colour grid can paint the
-images on almost any surface inside the hull, and the hull of 5 frame-filling views is a block); the sparse points are
-where matching across views pins it down. Both terms are added to the SDF trainer's sparse gradient through its
+images on almost any surface inside the hull, and the hull of 5 frame-filling views is a block); the matched points
+are where the views pin it down. A point set larger than ``batch`` is sampled afresh every step. Both terms are added to the SDF trainer's sparse gradient through its
 ``sdf_gradient`` hook, so they share the Gaussian blur and the Adam update of the photometric gradient.
 """
 from __future__ import annotations
@@ -37,46 +38,56 @@ class PointAnchor:
         weight: weight of the point term.
         free_ends: [M, 3] observed points and ``free_origins`` [M, 3] the centres of the cameras that observed them.
         free_weight: weight of the free-space term (0 = off).
-        seed: seed of the free-space samples (drawn from ``seed + iteration``: a resumed run draws the same).
+        seed: seed of the batches and free-space samples (drawn from ``seed + iteration``: a resumed run draws the
+            same).
+        batch: points and observations drawn per step (each set is used whole when it is no larger).
     """
 
     def __init__(
         self, points: Tensor, weight: float, free_ends: Optional[Tensor] = None, free_origins: Optional[Tensor] = None,
-        free_weight: float = 0.0, seed: int = 0,
+        free_weight: float = 0.0, seed: int = 0, batch: int = 8192,
     ):  # fmt: skip
         self.points = points  # [P, 3]
         self.weight = weight
         self.free_ends, self.free_origins = free_ends, free_origins  # [M, 3] each
         self.free_weight = free_weight if free_ends is not None and len(free_ends) else 0.0
         self.seed = seed
+        self.batch = batch
         self._gather: Optional[SparseGather] = None
         self.last_loss = 0.0  # mean |f(p)| of the last step (before the weight)
         self.last_free = 0.0  # mean relu(voxel - f(x)) of the last step (before the weight)
 
     @classmethod
-    def from_sparse(
-        cls, ply: Path, weight: float, free_weight: float, device: torch.device, seed: int = 0
+    def from_points(
+        cls, ply: Path, weight: float, free_weight: float, device: torch.device, seed: int = 0, batch: int = 8192
     ) -> "PointAnchor":
-        """The points of a SparsePoints ``points3D.ply`` (and, for ``free_weight > 0``, the observations of the
-        COLMAP model in ``colmap/`` beside it); an empty file is an error (nothing to anchor to)."""
+        """The points of a SparsePoints / StereoPoints ``points3D.ply`` (and, for ``free_weight > 0``, the
+        ``observations.npz`` beside it); an empty file is an error (nothing to anchor to)."""
         xyz, _ = load_points(ply)
         if len(xyz) == 0:
-            raise InputError(ply, "no sparse points to anchor the SDF to (set coarse_sdf.point_weight and "
+            raise InputError(ply, "no points to anchor the SDF to (set coarse_sdf.point_weight and "
                                   "free_space_weight to 0)")
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
         ends = origins = None
         if free_weight > 0:
-            ends, origins = (t(a) for a in load_observations(Path(ply).parent / "colmap"))
-        return cls(t(xyz), weight, ends, origins, free_weight, seed)
+            ends, origins = (t(a) for a in load_observations(Path(ply).parent / "observations.npz"))
+        return cls(t(xyz), weight, ends, origins, free_weight, seed, batch)
 
-    def free_samples(self, model: SDFModel, it: int) -> Tensor:
-        """[S, 3] random points of the camera-to-point segments, short of the points, inside the hull."""
-        g = torch.Generator(device=self.points.device).manual_seed(self.seed + it)
-        seg = self.free_ends - self.free_origins  # [M, 3]
+    def draw(self, n: int, g: torch.Generator) -> Optional[Tensor]:
+        """Indices of this step's batch out of ``n`` rows (None: all of them)."""
+        return torch.randperm(n, generator=g, device=g.device)[: self.batch] if n > self.batch else None
+
+    def free_samples(self, model: SDFModel, g: torch.Generator) -> Tensor:
+        """[S, 3] random points of (a batch of) the camera-to-point segments, short of the points, inside the hull."""
+        ends, origins = self.free_ends, self.free_origins
+        pick = self.draw(len(ends), g)
+        if pick is not None:
+            ends, origins = ends[pick], origins[pick]
+        seg = ends - origins  # [M, 3]
         length = seg.norm(dim=-1, keepdim=True)  # [M, 1]
         stop = (1 - FREE_MARGIN * model.geom.voxel_size / length).clamp(min=0)  # [M, 1] fraction where free ends
         u = torch.rand(len(seg), FREE_SAMPLES, 1, generator=g, device=seg.device) * stop[:, None]  # [M, K, 1]
-        x = (self.free_origins[:, None] + u * seg[:, None]).reshape(-1, 3)
+        x = (origins[:, None] + u * seg[:, None]).reshape(-1, 3)
         return x[inside_hull(model, x)]
 
     def n_inside(self, model: SDFModel) -> int:
@@ -85,8 +96,11 @@ class PointAnchor:
 
     def __call__(self, model: SDFModel, it: int, rows: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
         """Add the anchor's gradient to the trainer's sparse SDF gradient ``rows [U]``, ``grad [U, 1]``."""
-        pts = self.points[inside_hull(model, self.points)]
-        free = self.free_samples(model, it) if self.free_weight else pts[:0]
+        g = torch.Generator(device=self.points.device).manual_seed(self.seed + it)
+        pick = self.draw(len(self.points), g)
+        pts = self.points if pick is None else self.points[pick]
+        pts = pts[inside_hull(model, pts)]
+        free = self.free_samples(model, g) if self.free_weight else pts[:0]
         if len(pts) + len(free) == 0:
             return rows, grad
         gather = self._gather = SparseGather.for_model(self._gather, model)

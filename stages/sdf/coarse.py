@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, get_args
 
 import numpy as np
 import torch
@@ -14,7 +14,7 @@ from stages.scene.model import Scene
 from stages.sdf.anchor import PointAnchor
 from stages.sdf.bbox import visual_hull
 from stages.sdf.color import ColorModel
-from stages.sdf.config import CoarseSDFConfig
+from stages.sdf.config import AnchorPoints, CoarseSDFConfig
 from stages.sdf.grid import GridGeometry, sphere_sdf
 from stages.sdf.model import SDFModel
 from stages.sdf.rays import PixelPool
@@ -85,7 +85,7 @@ def run_coarse_sdf(
     out_dir: Path,
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
-    sparse_points: Optional[Path] = None,
+    anchor_points: Optional[Path] = None,
 ) -> CoarseSDFResult:
     """Train a coarse SDF grid on the training views of a prepared scene.
 
@@ -96,8 +96,8 @@ def run_coarse_sdf(
             (and ``checkpoint.pt`` while training: a second call on the same folder resumes from it).
         progress: progress callback.
         device: torch device (default CPU).
-        sparse_points: ``points3D.ply`` of SparsePoints, the anchor's points, with its ``colmap/`` model beside it
-            (needed when ``cfg.point_weight`` or ``cfg.free_space_weight`` is > 0).
+        anchor_points: ``points3D.ply`` of SparsePoints or StereoPoints, the anchor's points, with its
+            ``observations.npz`` beside it (needed when ``cfg.point_weight`` or ``cfg.free_space_weight`` is > 0).
 
     Returns:
         The run's key figures.
@@ -108,11 +108,15 @@ def run_coarse_sdf(
     model, from_masks = initial_model(scene, cfg, device)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
     anchor = None
+    if cfg.anchor_points not in get_args(AnchorPoints):
+        raise ValueError(f"coarse_sdf.anchor_points must be one of {get_args(AnchorPoints)}, not {cfg.anchor_points!r}")
     if cfg.point_weight > 0 or cfg.free_space_weight > 0:
-        if sparse_points is None:
-            raise ValueError("coarse_sdf.point_weight / free_space_weight > 0 need the sparse points (points3D.ply)")
-        anchor = PointAnchor.from_sparse(sparse_points, cfg.point_weight, cfg.free_space_weight, device, cfg.seed)
-        logger.info("sparse-point anchor: %d of %d points inside the visual hull, weight %g",
+        if anchor_points is None:
+            raise ValueError("coarse_sdf.point_weight / free_space_weight > 0 need the anchor points (points3D.ply)")
+        anchor = PointAnchor.from_points(
+            anchor_points, cfg.point_weight, cfg.free_space_weight, device, cfg.seed, cfg.anchor_batch
+        )
+        logger.info("%s-point anchor: %d of %d points inside the visual hull, weight %g", cfg.anchor_points,
                     anchor.n_inside(model), len(anchor.points), cfg.point_weight)  # fmt: skip
     trainer = Trainer(model, pool, cfg, scene.background_rgb, sdf_gradient=anchor)
     trainer.run(out_dir, progress, "coarse SDF")

@@ -6,6 +6,7 @@ from typing import Literal
 
 RgbLoss = Literal["mse", "l1"]
 GradientMode = Literal["central", "trilinear"]
+AnchorPoints = Literal["sparse", "stereo"]
 
 
 @dataclass
@@ -57,8 +58,10 @@ class CoarseSDFConfig(SDFTrainConfig):
     mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
-    point_weight: float = 0.0  # weight of |f(p)| at the SparsePoints points (Geo-NeuS anchor); > 0 runs SparsePoints
-    free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-SfM-point segments; > 0 runs SparsePoints
+    point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
+    free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
+    anchor_points: AnchorPoints = "sparse"  # anchor points: "sparse" (SfM, SparsePoints) or "stereo" (StereoPoints)
+    anchor_batch: int = 8192  # anchor points and observations drawn per step
 
 
 @dataclass
