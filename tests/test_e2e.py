@@ -134,3 +134,15 @@ def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> 
     assert isinstance(anchored.upstream()["anchor"], pipeline.SparsePoints)
     assert isinstance(stereo.upstream()["anchor"], pipeline.StereoPoints)
     assert len({plain.signature, anchored.signature, stereo.signature}) == 3
+
+
+def test_coarse_sdf_anchored_to_stereo_points_runs_through_the_cli(tmp_path: Path) -> None:
+    overrides = ["--set", "coarse_sdf.point_weight=0.1", "--set", "coarse_sdf.free_space_weight=0.1",
+                 "--set", "coarse_sdf.anchor_points=stereo", "--set", "stereo.depth_planes=32"]  # fmt: skip
+    cli(tmp_path, "run", "CoarseSDF", "--scene", "demo", "--config", "configs/tiny.yaml", *overrides)
+    stages = {p.split("/")[1]: tmp_path / p for p in stage_folders(tmp_path)}
+    assert "StereoPoints" in stages and "SparsePoints" not in stages
+    stereo = json.loads((stages["StereoPoints"] / "manifest.json").read_text())["figures"]
+    assert stereo["num_points"] > 0 and (stages["StereoPoints"] / "observations.npz").exists()
+    coarse = json.loads((stages["CoarseSDF"] / "manifest.json").read_text())
+    assert "anchor" in coarse["upstream"] and coarse["figures"]["iterations"] == 30
