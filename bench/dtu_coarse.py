@@ -3,9 +3,10 @@
 Runs CoarseSDF + ExtractMesh through the pipeline (configs/dtu.yaml + configs/demo.yaml, CPU-sized overrides) once
 per variant, side by side on the same prepared scene:
 
-- ``plain``: the coarse stage as configured for synthetic scenes (view-dependent colour, unblurred grid, no anchor);
-- ``sfm_anchor``: the sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF rendering) with
-  the anchor and its free-space term on the SfM points of SparsePoints;
+- ``plain``: the coarse stage as configured for synthetic scenes (view-dependent colour, unblurred grid, the default
+  TV weight, no anchor);
+- ``sfm_anchor``: the sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF rendering, a
+  stronger TV term) with the anchor and its free-space term on the SfM points of SparsePoints;
 - ``stereo_anchor``: configs/dtu.yaml as shipped: the same, anchored to the plane-sweep points of StereoPoints.
 
 Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
@@ -37,7 +38,7 @@ CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hul
        "coarse_sdf.inv_s_end=205", "coarse_sdf.checkpoint_every=500", "threads=1"]  # fmt: skip
 VARIANTS = {
     "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0",
-              "coarse_sdf.free_space_weight=0"],
+              "coarse_sdf.free_space_weight=0", "coarse_sdf.tv_sdf_weight=0.1"],
     "sfm_anchor": ["coarse_sdf.anchor_points=sparse"],
     "stereo_anchor": [],
 }
