@@ -60,10 +60,10 @@ class StereoResult:
     status: str  # "ok" or why the point cloud is empty
 
 
-def gray(view: View, device: torch.device) -> Tensor:
-    """[1, 1, H, W] grey image in [0, 1]."""
-    rgb = torch.as_tensor(view.load_rgb(), device=device)
-    return (rgb @ torch.tensor([0.299, 0.587, 0.114], device=device))[None, None]
+def gray(rgb: np.ndarray, device: torch.device) -> Tensor:
+    """[1, 1, H, W] grey image in [0, 1] of an RGB image [H, W, 3]."""
+    rgb_t = torch.as_tensor(rgb, device=device)
+    return (rgb_t @ torch.tensor([0.299, 0.587, 0.114], device=device))[None, None]
 
 
 def axis_angle(a: View, b: View) -> float:
@@ -161,6 +161,7 @@ def plane_sweep(views: list[View], r: int, sources: list[int], images: list[Tens
     for j in sources:
         P = torch.as_tensor(views[j].K @ views[j].w2c[:3], device=device) @ c2w  # [3, 4] reference camera -> pixels
         warps.append((rays @ P[:, :3].T, P[:, 3]))
+    step = (inv[1] - inv[0]) if len(inv) > 1 else inv[0] * 0  # inverse-depth spacing of the planes
     best = torch.full((h * w,), -2.0, device=device)  # NCC of the best plane so far
     best_depth = torch.zeros(h * w, dtype=torch.float64, device=device)
     cost = torch.full((cfg.depth_planes + 2, h * w), -2.0, device=device)  # padded by one plane on each side
@@ -192,7 +193,6 @@ def plane_sweep(views: list[View], r: int, sources: list[int], images: list[Tens
         c0, c1, c2 = (cost.gather(0, (idx_dir + o)[None])[0] for o in (0, 1, 2))  # planes i-1, i, i+1
         curve = c0 - 2 * c1 + c2
         offset = torch.where(curve < -1e-6, 0.5 * (c0 - c2) / curve, torch.zeros_like(curve)).clamp(-0.5, 0.5)
-        step = (inv[1] - inv[0]) if len(inv) > 1 else inv[0] * 0
         better = top_dir > best
         best = torch.where(better, top_dir, best)
         best_depth = torch.where(better, scale / (inv[idx_dir] + offset.double() * step), best_depth)
@@ -261,7 +261,8 @@ def run_stereo_points(
         raise InputError(Path(scene_dir) / "scene.json", f"stereo needs at least 2 training views, not {len(views)}")
     out_dir = Path(out_dir)
     (out_dir / "depth").mkdir(exist_ok=True)
-    images = [gray(v, device) for v in views]
+    colours = [v.load_rgb() for v in views]  # [H, W, 3] each
+    images = [gray(c, device) for c in colours]
     masks = [torch.as_tensor(v.load_mask(), device=device) if v.mask else None for v in views]
     depths, scores = [], []
     for r in track(range(len(views)), len(views), "plane sweep", lambda f, m: progress(0.9 * f, m)):
@@ -288,7 +289,7 @@ def run_stereo_points(
         coverage.append(float(keep.sum()) / max(float(area), 1.0))
         points = backproject(view, depths[r])[keep].cpu().numpy()  # [N, 3]
         xyz.append(points)
-        rgb.append((view.load_rgb().reshape(-1, 3)[keep.cpu().numpy()] * 255).round().astype(np.uint8))
+        rgb.append((colours[r].reshape(-1, 3)[keep.cpu().numpy()] * 255).round().astype(np.uint8))
         kept_ncc.append(scores[r].reshape(-1)[keep].cpu().numpy())
         agree[r] = True  # the reference view observed every one of its points
         for j, seen in enumerate(agree[:, keep].cpu().numpy()):

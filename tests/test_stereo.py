@@ -107,7 +107,7 @@ def test_tilted_planes_match_the_oblique_top_face_better(stereo_run):
 
     scene, _, _ = stereo_run
     views = scene.train_views
-    images = [gray(v, torch.device("cpu")) for v in views]
+    images = [gray(v.load_rgb(), torch.device("cpu")) for v in views]
     truth = true_depth(scene, views[1])
     top = torch.as_tensor(views[1].load_mask())  # the box; the top face is what fronto-parallel windows miss
 
