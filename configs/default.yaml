@@ -42,9 +42,12 @@ stereo:                 # StereoPoints: plane-sweep multi-view stereo with known
   slants: 4             # tilted plane normals swept besides the fronto-parallel one (0: fronto-parallel only)
   slant_angle: 40.0     # degrees between the tilted normals and the optical axis
   window: 7             # NCC window side in pixels (odd)
-  sources: 2            # source views per reference view: those with the closest viewing direction
-  max_source_angle: 60.0  # degrees; views whose optical axis is further from the reference's are not used
-  min_ncc: 0.3          # minimum mean NCC over the sources for a depth to be kept
+  sources: 4            # source views per reference view: those with the closest viewing direction
+  best_sources: 2       # average only the best this many sources' NCC per pixel and plane (0: all; occlusion-robust)
+  max_source_angle: 90.0  # degrees; views whose optical axis is further from the reference's are not used
+  min_ncc: 0.3          # minimum mean NCC (over the best sources) at the chosen plane for a depth to be kept
+  smooth_small: 0.1     # semi-global matching: penalty (in 1 - NCC) for a one-plane step between neighbours
+  smooth_large: 1.0     # ... and for a larger jump (0: no aggregation, each pixel takes its own best plane)
   min_consistent: 1     # other views whose depth maps must agree with a kept depth
   max_reproj_error: 1.5 # forward-backward reprojection error (pixels) of an agreeing view
   max_depth_error: 0.01 # relative depth difference of an agreeing view

@@ -66,6 +66,7 @@ class StereoPoints(SceneStage):
     """Plane-sweep stereo on the training views with the known cameras + consistency fusion -> points3D.ply."""
 
     sections = ("stereo",)
+    version = "2"  # 2: best-sources NCC + semi-global aggregation
     gpu = True
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:

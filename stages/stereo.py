@@ -1,9 +1,13 @@
 """StereoPoints: dense multi-view-stereo points of the training views, with their *known* cameras.
 
 Plane sweep (Collins 1996) per training view: fronto-parallel and tilted planes (Gallup et al. 2007), uniform in
-inverse depth over the scene's bounding box, each source view warped onto every plane, zero-mean normalised cross-correlation (NCC) over a square window,
-averaged over the nearest source views; the best plane per pixel, refined by a parabola through its neighbours. Depths
-are kept where the NCC is high enough, where the window lies inside the mask (when there is one), and where at least ``min_consistent`` other
+inverse depth over the scene's bounding box, each source view warped onto every plane, zero-mean normalised
+cross-correlation (NCC) over a square window, averaged over the best few of the nearest source views (a source that
+is occluded there or sees the surface at a grazing angle is left out, as in COLMAP's view selection). Each normal's
+cost volume is aggregated by semi-global matching (Hirschmueller 2008) along the 4 image axes, so repeated texture
+(roof tiles) and weak texture take the plane of their surroundings rather than a lone best match; the best plane
+per pixel is refined by a parabola through its neighbours. Depths are kept where the NCC at that plane is high
+enough, where the window lies inside the mask (when there is one), and where at least ``min_consistent`` other
 views' depth maps agree (forward-backward reprojection, the geometric check of COLMAP's fusion). The fused points
 anchor the coarse SDF (``coarse_sdf.anchor_points: stereo``) where a few hundred SfM points are too sparse to:
 textured walls are matched densely, uniform areas stay empty. Pure PyTorch: runs on CPU and CUDA.
@@ -39,12 +43,15 @@ class StereoConfig:
     slants: int = 4  # tilted plane normals swept besides the fronto-parallel one (0: fronto-parallel only)
     slant_angle: float = 40.0  # degrees between the tilted normals and the optical axis
     window: int = 7  # NCC window side in pixels (odd)
-    sources: int = 2  # source views per reference view: those with the closest viewing direction
-    max_source_angle: float = 60.0  # degrees; views whose optical axis is further from the reference's are not used
-    min_ncc: float = 0.3  # minimum mean NCC over the sources for a depth to be kept
+    sources: int = 4  # source views per reference view: those with the closest viewing direction
+    best_sources: int = 2  # average only the best this many sources' NCC per pixel and plane (0: all of them)
+    max_source_angle: float = 90.0  # degrees; views whose optical axis is further from the reference's are not used
+    min_ncc: float = 0.3  # minimum mean NCC (over the best sources) at the chosen plane for a depth to be kept
     min_consistent: int = 1  # other views whose depth maps must agree with a kept depth
     max_reproj_error: float = 1.5  # forward-backward reprojection error (pixels) of an agreeing view
     max_depth_error: float = 0.01  # relative depth difference of an agreeing view
+    smooth_small: float = 0.1  # semi-global matching: penalty (in 1 - NCC) for a one-plane step between neighbours
+    smooth_large: float = 1.0  # ... and for a larger jump (0: no aggregation, each pixel takes its own best plane)
     plane_chunk: int = 16  # planes warped at once (memory: chunk x H x W floats per buffer)
 
 
@@ -142,6 +149,33 @@ def sweep_normals(cfg: StereoConfig) -> Tensor:
     return torch.tensor(normals, dtype=torch.float64)
 
 
+def scanline(cost: Tensor, small: float, large: float) -> Tensor:
+    """Semi-global aggregation of a cost volume [N, D, M] along its first axis (one scanline direction).
+
+    ``L(p, d) = C(p, d) + min(L(p-1, d), L(p-1, d +- 1) + small, min_k L(p-1, k) + large) - min_k L(p-1, k)``
+    (Hirschmueller, PAMI 2008), with the planes ``d`` of the sweep as the labels.
+    """
+    out = torch.empty_like(cost)
+    prev = out[0] = cost[0]
+    inf = torch.full_like(prev[:1], float("inf"))
+    for i in range(1, len(cost)):
+        low = prev.min(0, keepdim=True).values  # [1, M]
+        step = torch.minimum(torch.cat([prev[1:], inf]), torch.cat([inf, prev[:-1]])) + small
+        prev = out[i] = cost[i] + torch.minimum(torch.minimum(prev, step), low + large) - low
+    return out
+
+
+def semi_global(cost: Tensor, small: float, large: float) -> Tensor:
+    """Cost volume [D, H, W] aggregated along the 4 image axes' scanlines (mean of the 4 paths), which favours
+    neighbours on the same plane: repeated roof tiles and weak texture take the plane of their surroundings."""
+    rows = cost.permute(2, 0, 1)  # [W, D, H]: scan along x
+    cols = cost.permute(1, 0, 2)  # [H, D, W]: scan along y
+    total = scanline(rows, small, large) + scanline(rows.flip(0), small, large).flip(0)
+    total = total.permute(1, 2, 0)  # [D, H, W]
+    total = total + (scanline(cols, small, large) + scanline(cols.flip(0), small, large).flip(0)).permute(1, 0, 2)
+    return total / 4
+
+
 def plane_sweep(views: list[View], r: int, sources: list[int], images: list[Tensor], bbox: np.ndarray,
                 cfg: StereoConfig) -> tuple[Tensor, Tensor]:  # fmt: skip
     """Depth [H, W] and its mean NCC [H, W] of view ``r`` by sweeping planes through the ``sources``.
@@ -162,17 +196,16 @@ def plane_sweep(views: list[View], r: int, sources: list[int], images: list[Tens
         P = torch.as_tensor(views[j].K @ views[j].w2c[:3], device=device) @ c2w  # [3, 4] reference camera -> pixels
         warps.append((rays @ P[:, :3].T, P[:, 3]))
     step = (inv[1] - inv[0]) if len(inv) > 1 else inv[0] * 0  # inverse-depth spacing of the planes
-    best = torch.full((h * w,), -2.0, device=device)  # NCC of the best plane so far
+    best = torch.full((h * w,), -2.0, device=device)  # score of the best plane so far
+    best_ncc = torch.full((h * w,), -1.0, device=device)  # its NCC
     best_depth = torch.zeros(h * w, dtype=torch.float64, device=device)
-    cost = torch.full((cfg.depth_planes + 2, h * w), -2.0, device=device)  # padded by one plane on each side
     for normal in sweep_normals(cfg).to(device):
         facing = rays @ normal  # [HW]
         scale = torch.where(facing > 0.25 * normal[2], normal[2] / facing, torch.zeros_like(facing))  # depth / plane
-        top_dir = torch.full_like(best, -2.0)
-        idx_dir = torch.zeros(h * w, dtype=torch.long, device=device)
+        ncc = torch.full((cfg.depth_planes, h * w), -1.0, device=device)  # [D, HW] mean NCC of every plane
         for k0 in range(0, cfg.depth_planes, cfg.plane_chunk):
             depth = scale[None] / inv[k0: k0 + cfg.plane_chunk, None]  # [d, HW] depth of the planes at each pixel
-            ncc = torch.zeros(depth.shape, device=device)
+            per_source = []  # [d, HW] NCC of each source
             in_range = ((depth > 0.9 * near) & (depth < 1.1 * far)).view(-1, 1, h, w)
             for j, (a, b) in zip(sources, warps):
                 grid, valid = to_grid(a[None] * depth[..., None] + b, views[j])  # [d, HW, 2], [d, HW]
@@ -183,20 +216,24 @@ def plane_sweep(views: list[View], r: int, sources: list[int], images: list[Tens
                 cov = window_mean(src * images[r], cfg.window) - mean_s * mean_r
                 score = cov / (var_s * var_r).clamp(min=1e-10).sqrt()
                 ok = valid.view(-1, 1, h, w) & in_range & (var_s > 1e-5) & (var_r > 1e-5)
-                ncc += torch.where(ok, score, torch.full_like(score, -1.0)).view(len(depth), -1)
-            ncc /= max(len(sources), 1)
-            cost[k0 + 1: k0 + 1 + len(depth)] = ncc
-            top, idx = ncc.max(0)
-            better = top > top_dir
-            top_dir = torch.where(better, top, top_dir)
-            idx_dir = torch.where(better, idx + k0, idx_dir)
-        c0, c1, c2 = (cost.gather(0, (idx_dir + o)[None])[0] for o in (0, 1, 2))  # planes i-1, i, i+1
+                per_source.append(torch.where(ok, score, torch.full_like(score, -1.0)).view(len(depth), -1))
+            stacked = torch.stack(per_source)  # [S, d, HW]
+            if 0 < cfg.best_sources < len(sources):
+                stacked = stacked.topk(cfg.best_sources, dim=0).values
+            ncc[k0: k0 + len(depth)] = stacked.mean(0)
+        score = ncc
+        if cfg.smooth_large > 0:
+            score = -semi_global(1 - ncc.view(-1, h, w), cfg.smooth_small, cfg.smooth_large).view_as(ncc)
+        top, idx = score.max(0)
+        padded = F.pad(score[None, None], (0, 0, 1, 1), mode="reflect")[0, 0]  # [D + 2, HW]: flat past the ends
+        c0, c1, c2 = (padded.gather(0, (idx + o)[None])[0] for o in (0, 1, 2))  # planes i-1, i, i+1
         curve = c0 - 2 * c1 + c2
         offset = torch.where(curve < -1e-6, 0.5 * (c0 - c2) / curve, torch.zeros_like(curve)).clamp(-0.5, 0.5)
-        better = top_dir > best
-        best = torch.where(better, top_dir, best)
-        best_depth = torch.where(better, scale / (inv[idx_dir] + offset.double() * step), best_depth)
-    return best_depth.float().view(h, w), best.view(h, w)
+        better = (top > best) & (scale > 0)
+        best = torch.where(better, top, best)
+        best_ncc = torch.where(better, ncc.gather(0, idx[None])[0], best_ncc)
+        best_depth = torch.where(better, scale / (inv[idx] + offset.double() * step), best_depth)
+    return best_depth.float().view(h, w), best_ncc.view(h, w)
 
 
 def backproject(view: View, depth: Tensor) -> Tensor:

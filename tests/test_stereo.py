@@ -120,3 +120,59 @@ def test_tilted_planes_match_the_oblique_top_face_better(stereo_run):
     fronto = share_within(StereoConfig(depth_planes=128, plane_chunk=32, slants=0))
     tilted = share_within(CFG)
     assert tilted > fronto + 0.05 and tilted > 0.8, (fronto, tilted)
+
+
+def scanline_reference(cost: np.ndarray, small: float, large: float) -> np.ndarray:
+    """Semi-global recursion of one scanline [N, D] written out pixel by pixel and label by label."""
+    out = np.empty_like(cost)
+    out[0] = cost[0]
+    for i in range(1, len(cost)):
+        prev, low = out[i - 1], out[i - 1].min()
+        for d in range(cost.shape[1]):
+            step = min(prev[d - 1] if d > 0 else np.inf, prev[d + 1] if d + 1 < cost.shape[1] else np.inf)
+            out[i, d] = cost[i, d] + min(prev[d], step + small, low + large) - low
+    return out
+
+
+def test_scanline_matches_the_written_out_recursion():
+    from stages.stereo import scanline
+
+    cost = np.random.default_rng(0).random((9, 6, 3))  # [N, D, M]: 3 independent scanlines
+    got = scanline(torch.as_tensor(cost), 0.1, 0.4).numpy()
+    for m in range(3):
+        np.testing.assert_allclose(got[:, :, m], scanline_reference(cost[:, :, m], 0.1, 0.4), rtol=1e-12)
+    assert np.allclose(scanline(torch.as_tensor(cost), 0.0, 0.0).numpy(), cost)  # no penalty: nothing aggregated
+
+
+def test_semi_global_recovers_a_plane_under_ambiguous_costs():
+    from stages.stereo import semi_global
+
+    rng = np.random.default_rng(1)
+    cost = rng.random((32, 40, 40)) * 0.2 + 0.5  # [D, H, W]
+    cost[12] -= 0.1  # the true plane is better on average...
+    decoys = rng.random((40, 40)) < 0.4  # ...but a repeated pattern makes a far plane win, narrowly, at 40 % of
+    cost[25][decoys] = cost[12][decoys] - 0.05  # the pixels
+    wta = cost.argmin(0)
+    sgm = semi_global(torch.as_tensor(cost), 0.05, 0.5).argmin(0).numpy()
+    assert np.mean(wta == 12) < 0.4 and np.mean(sgm == 12) > 0.9
+
+
+def test_best_sources_keeps_the_depth_where_one_source_is_occluded(stereo_run):
+    from stages.stereo import plane_sweep
+
+    scene, _, _ = stereo_run
+    views = scene.train_views
+    images = [gray(v.load_rgb(), torch.device("cpu")) for v in views]
+    truth = true_depth(scene, views[1])
+    box = torch.as_tensor(views[1].load_mask())
+    images[0] = images[0].flip(-1)  # source 0 now shows nothing that matches: an occluder over the whole view
+
+    def kept_and_right(cfg: StereoConfig) -> float:
+        """Share of the box's pixels whose depth is within 2 % and whose NCC clears a strict 0.7."""
+        depth, score = plane_sweep(views, 1, select_sources(views, 1, cfg), images, scene.bbox, cfg)
+        rel = np.abs(depth.numpy() - truth) / truth
+        return float(np.mean(((rel < 0.02) & (score.numpy() >= 0.7))[box.numpy()]))
+
+    every = kept_and_right(StereoConfig(depth_planes=128, plane_chunk=32, sources=3))
+    best = kept_and_right(StereoConfig(depth_planes=128, plane_chunk=32, sources=3, best_sources=2))
+    assert best > every + 0.2 and best > 0.35, (every, best)
