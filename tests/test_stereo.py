@@ -4,7 +4,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pytest
 import torch
 import trimesh
@@ -14,7 +13,7 @@ from stages.common import InputError
 from stages.scene.model import Scene
 from stages.sparse import load_observations, load_points
 from stages.stereo import StereoConfig, agreeing_views, gray, run_stereo_points, select_sources
-from tests.textured_scenes import box_mesh, make_scene
+from tests.textured_scenes import box_mesh, make_scene, true_depth
 
 CFG = StereoConfig(depth_planes=128, plane_chunk=32)
 
@@ -26,16 +25,6 @@ def stereo_run(tmp_path_factory) -> tuple[Scene, Path, object]:
     out = root / "out"
     out.mkdir()
     return scene, out, run_stereo_points(root / "scene", CFG, out)
-
-
-def true_depth(scene: Scene, view) -> np.ndarray:
-    """[H, W] z depth of the ground-truth mesh in ``view`` (inf where the ray misses)."""
-    mesh = trimesh.load(scene.gt_mesh)
-    rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(mesh.vertices, o3d.core.float32), o3d.core.Tensor(mesh.faces, o3d.core.uint32))
-    o, d = view.rays()
-    t = rc.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).reshape(-1, 6)))["t_hit"].numpy()
-    return (t * (d.reshape(-1, 3) @ view.c2w[:3, 2])).reshape(view.height, view.width)
 
 
 def test_depth_maps_match_the_ray_cast_truth(stereo_run):

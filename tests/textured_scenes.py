@@ -59,3 +59,13 @@ def box_mesh() -> trimesh.Trimesh:
     box = trimesh.creation.box(extents=(1.0, 0.8, 0.7))
     box.apply_transform(trimesh.transformations.rotation_matrix(0.5, [0, 0, 1]))
     return box
+
+
+def true_depth(scene: Scene, view: View) -> np.ndarray:
+    """[H, W] z depth of the scene's ground-truth mesh in ``view`` (inf where the ray misses)."""
+    mesh = trimesh.load(scene.gt_mesh)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(mesh.vertices, o3d.core.float32), o3d.core.Tensor(mesh.faces, o3d.core.uint32))
+    o, d = view.rays()
+    t = rc.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).reshape(-1, 6)))["t_hit"].numpy()
+    return (t * (d.reshape(-1, 3) @ view.c2w[:3, 2])).reshape(view.height, view.width)
