@@ -1,6 +1,7 @@
 """StereoPoints on a tiny textured box: depth maps equal to the ray-cast truth, points on the surface, consistency."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,9 @@ def test_a_wrong_depth_map_finds_no_agreeing_view(stereo_run):
 def test_sources_are_the_closest_viewing_directions(stereo_run):
     scene, _, _ = stereo_run
     views = scene.train_views  # an arc from -40 to 40 degrees of azimuth
-    assert select_sources(views, 0, CFG) == [1, 2] and sorted(select_sources(views, 1, CFG)) == [0, 2]
+    two = StereoConfig(sources=2)
+    assert select_sources(views, 0, two) == [1, 2] and sorted(select_sources(views, 1, two)) == [0, 2]
+    assert select_sources(views, 0, CFG) == [1, 2, 3]  # all the others, nearest first
     assert select_sources(views, 0, StereoConfig(max_source_angle=10.0)) == []
 
 
@@ -106,8 +109,9 @@ def test_tilted_planes_match_the_oblique_top_face_better(stereo_run):
         rel = np.abs(depth.numpy() - truth) / truth
         return float(np.mean(rel[kept.numpy()] < 0.02))
 
-    fronto = share_within(StereoConfig(depth_planes=128, plane_chunk=32, slants=0))
-    tilted = share_within(CFG)
+    wta = dataclasses.replace(CFG, sources=2, best_sources=0, smooth_large=0.0)  # each pixel's own best plane
+    fronto = share_within(dataclasses.replace(wta, slants=0))
+    tilted = share_within(wta)
     assert tilted > fronto + 0.05 and tilted > 0.8, (fronto, tilted)
 
 
@@ -162,6 +166,6 @@ def test_best_sources_keeps_the_depth_where_one_source_is_occluded(stereo_run):
         rel = np.abs(depth.numpy() - truth) / truth
         return float(np.mean(((rel < 0.02) & (score.numpy() >= 0.7))[box.numpy()]))
 
-    every = kept_and_right(StereoConfig(depth_planes=128, plane_chunk=32, sources=3))
-    best = kept_and_right(StereoConfig(depth_planes=128, plane_chunk=32, sources=3, best_sources=2))
+    every = kept_and_right(dataclasses.replace(CFG, sources=3, best_sources=0))
+    best = kept_and_right(dataclasses.replace(CFG, sources=3, best_sources=2))
     assert best > every + 0.2 and best > 0.35, (every, best)
