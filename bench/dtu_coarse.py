@@ -7,7 +7,8 @@ per variant, side by side on the same prepared scene:
   TV weight, no anchor);
 - ``sfm_anchor``: the sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF rendering, a
   stronger TV term) with the anchor and its free-space term on the SfM points of SparsePoints;
-- ``stereo_anchor``: configs/dtu.yaml as shipped: the same, anchored to the plane-sweep points of StereoPoints.
+- ``stereo_anchor``: configs/dtu.yaml as shipped: the same, anchored to the plane-sweep points of StereoPoints;
+- ``stereo_anchor_96`` (on request): the same on the paper's 96^3 grid, 4000 iterations.
 
 Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
 watertightness, and the distance to the mesh from two point sets (inside the unit sphere): the SfM points
@@ -15,7 +16,8 @@ watertightness, and the distance to the mesh from two point sets (inside the uni
 only 3D references; a variant anchored to one set trains on it, so only the other set is held out for it. Writes a picture per variant (mesh shaded from the
 training cameras under the photos) to ``<workdir>/dtu_coarse_<variant>.png``.
 
-Usage: ``.venv/bin/python bench/dtu_coarse.py [--scene ../shared/data/dtu_scan24] [--workdir workdir]``
+Usage: ``.venv/bin/python bench/dtu_coarse.py [--scene ../shared/data/dtu_scan24] [--workdir workdir] [--variants ...]``
+(default: plain, sfm_anchor, stereo_anchor; ``stereo_anchor_96`` is the same at the paper's 96^3 grid)
 Writes bench/results/dtu_coarse.md and bench/results/dtu_coarse.json.
 """
 from __future__ import annotations
@@ -41,7 +43,10 @@ VARIANTS = {
               "coarse_sdf.free_space_weight=0", "coarse_sdf.tv_sdf_weight=0.1"],
     "sfm_anchor": ["coarse_sdf.anchor_points=sparse"],
     "stereo_anchor": [],
+    # the paper's 96^3 grid on a shortened schedule (~25 min on one core): run with --variants stereo_anchor_96
+    "stereo_anchor_96": ["coarse_sdf.resolution=96", "coarse_sdf.iterations=4000"],
 }
+DEFAULT_VARIANTS = ["plain", "sfm_anchor", "stereo_anchor"]
 REFERENCES = {"sfm": "SparsePoints", "stereo": "StereoPoints"}  # point set -> the stage that makes it
 
 
@@ -108,21 +113,28 @@ def picture(scene_dir: Path, mesh_ply: Path, out: Path) -> None:
 
 
 def write_report(rows: dict) -> None:
+    """Merge ``rows`` into the stored results (variants not run keep their last rows) and write both tables."""
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "dtu_coarse.json").write_text(json.dumps(rows, indent=1))
+    stored = RESULTS / "dtu_coarse.json"
+    rows = {**(json.loads(stored.read_text()) if stored.is_file() else {}), **rows}
+    rows = {name: rows[name] for name in VARIANTS if name in rows}
+    stored.write_text(json.dumps(rows, indent=1))
     lines = [
         "# Coarse SDF on DTU scan24: 5 training views (25, 22, 28, 40, 44) at 1/4 resolution, 25 held-out views",
         "",
-        "`.venv/bin/python bench/dtu_coarse.py` (CPU budget: " + ", ".join(CPU) + ")",
+        "`.venv/bin/python bench/dtu_coarse.py [--variants ...]` (CPU budget: " + ", ".join(CPU) + "; a variant's"
+        " own overrides come after these)",
         "",
-        "| variant | held-out PSNR | train PSNR | train s | faces | components | watertight | SfM pts median dist |"
-        " SfM pts < 0.02 | stereo pts median dist | stereo pts < 0.02 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | grid | iterations | held-out PSNR | train PSNR | train s | faces | components | watertight |"
+        " SfM pts median dist | SfM pts < 0.02 | stereo pts median dist | stereo pts < 0.02 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         dist = " | ".join(f"{r[k]['median']:.4f} | {r[k]['within_0.02']:.2f}" for k in REFERENCES)
+        given = dict(o.split("=", 1) for o in r["overrides"])  # the last override of a key wins, as in the run
         lines.append(
-            f"| {name} | {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
+            f"| {name} | {given['coarse_sdf.resolution']}^3 | {given['coarse_sdf.iterations']} "
+            f"| {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
             f"| {r['components']} | {r['watertight']} | {dist} |"
         )
     lines += ["", "Distances in normalised units (the object fits the unit sphere; the grid's voxel is about 0.05). A",
@@ -136,11 +148,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", default=str(ROOT.parent / "shared" / "data" / "dtu_scan24"), help="DTU scene folder")
     ap.add_argument("--workdir", default=str(ROOT / "workdir"), help="pipeline artifact root")
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS), help="variants to run")
     args = ap.parse_args()
     workdir, scene = Path(args.workdir), Path(args.scene)
     rows = {}
-    for name, extra in VARIANTS.items():
-        overrides = CPU + extra
+    for name in args.variants:
+        overrides = CPU + VARIANTS[name]
         wall = run_variant(workdir, scene, overrides)
         dirs = stage_dirs(workdir, scene, overrides, "ExtractMesh")
         coarse = json.loads((dirs["CoarseSDF"] / "manifest.json").read_text())["figures"]
