@@ -106,7 +106,8 @@ def test_tilted_planes_match_the_oblique_top_face_better(stereo_run):
     def share_within(cfg: StereoConfig) -> float:
         depth, score = plane_sweep(views, 1, select_sources(views, 1, cfg), images, scene.bbox, cfg)
         kept = (score >= cfg.min_ncc) & top
-        rel = np.abs(depth.numpy() - truth) / truth
+        with np.errstate(invalid="ignore"):  # inf - inf where the ray misses the box (outside `top`)
+            rel = np.abs(depth.numpy() - truth) / truth
         return float(np.mean(rel[kept.numpy()] < 0.02))
 
     wta = dataclasses.replace(CFG, sources=2, best_sources=0, smooth_large=0.0)  # each pixel's own best plane
