@@ -8,7 +8,7 @@ per variant, side by side on the same prepared scene:
 - ``sfm_anchor``: the sparse-view coarse settings (view-independent colour, Voxurf's smoothed SDF rendering, a
   stronger TV term) with the anchor and its free-space term on the SfM points of SparsePoints;
 - ``stereo_anchor``: configs/dtu.yaml as shipped: the same, anchored to the plane-sweep points of StereoPoints;
-- ``stereo_anchor_96`` (on request): the same on the paper's 96^3 grid, 4000 iterations.
+- ``stereo_anchor_96`` (on request): the same on the paper's 96^3 grid, 3000 iterations, dtu.yaml's TV weight.
 
 Reports the held-out-view PSNR of the SDF renders (the scene's test views), the mesh's size, components and
 watertightness, and the distance to the mesh from two point sets (inside the unit sphere): the SfM points
@@ -36,15 +36,17 @@ RESULTS = ROOT / "bench" / "results"
 sys.path.insert(0, str(ROOT))
 
 # CPU budget: a 40^3 grid, 2000 iterations of 1024 rays (~3 min per variant on one core), sharpness to Voxurf's 205
+# TV is tuned per grid: 1.0 at 40^3 (3.0: 19.39 dB), dtu.yaml's 3.0 at 96^3 (1.0 with 4000 iterations: 19.48 dB)
 CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hull_resolution=96",
-       "coarse_sdf.inv_s_end=205", "coarse_sdf.checkpoint_every=500", "threads=1"]  # fmt: skip
+       "coarse_sdf.inv_s_end=205", "coarse_sdf.checkpoint_every=500", "coarse_sdf.tv_sdf_weight=1.0",
+       "threads=1"]  # fmt: skip
 VARIANTS = {
     "plain": ["coarse_sdf.view_dependent=true", "coarse_sdf.smooth_render=false", "coarse_sdf.point_weight=0",
               "coarse_sdf.free_space_weight=0", "coarse_sdf.tv_sdf_weight=0.1"],
     "sfm_anchor": ["coarse_sdf.anchor_points=sparse"],
     "stereo_anchor": [],
-    # the paper's 96^3 grid on a shortened schedule (~25 min on one core): run with --variants stereo_anchor_96
-    "stereo_anchor_96": ["coarse_sdf.resolution=96", "coarse_sdf.iterations=4000"],
+    # the paper's 96^3 grid on a shortened schedule (~20 min on one core): run with --variants stereo_anchor_96
+    "stereo_anchor_96": ["coarse_sdf.resolution=96", "coarse_sdf.iterations=3000", "coarse_sdf.tv_sdf_weight=3.0"],
 }
 DEFAULT_VARIANTS = ["plain", "sfm_anchor", "stereo_anchor"]
 REFERENCES = {"sfm": "SparsePoints", "stereo": "StereoPoints"}  # point set -> the stage that makes it

@@ -9,7 +9,7 @@ scene:
 coarse_sdf:             # sparse views (bench/results/dtu_coarse.md): colour cannot explain what geometry must
   view_dependent: false # one colour per point: 5 views cannot tell view-dependent colour from wrong depth
   smooth_render: true   # Voxurf's smoothed SDF: the photo texture cannot carve voxel-sized grooves
-  tv_sdf_weight: 1.0    # 10x the default TV: flat where nothing is matched (held-out PSNR 19.03 -> 19.80 at 40^3)
+  tv_sdf_weight: 3.0    # 30x the default TV, flat where nothing is matched (96^3: 20.06 dB held out vs 19.48 at 1.0)
   point_weight: 0.1     # pin the surface to matched points (Geo-NeuS): the paper's normal priors are not shipped
   free_space_weight: 0.1  # ... and keep the camera-to-point segments empty (1.0 tunnels through the walls)
   anchor_points: stereo # the plane-sweep points (~190k on scan24) rather than the ~300 SfM points
