@@ -95,22 +95,24 @@ def point_distance(points_ply: Path, mesh_ply: Path) -> dict:
 
 
 def picture(scene_dir: Path, mesh_ply: Path, out: Path) -> None:
-    """The training photos over the mesh shaded from the same cameras, plus one held-out view."""
+    """The training photos over the mesh shaded from the same cameras and one held-out view, then the mesh from the
+    report's preview cameras all around it (the back, which no training view sees, included)."""
     import cv2
     import trimesh
 
-    from stages.report import shade_mesh
+    from stages.report import preview_cameras, shade_mesh
     from stages.scene.model import Scene
 
     scene = Scene.load(scene_dir)
+    mesh = trimesh.load(mesh_ply, process=False)
     views = scene.train_views + scene.test_views[:1]
-    shaded = shade_mesh(trimesh.load(mesh_ply, process=False), views)
+    h = 150
     cols = []
-    for v, s in zip(views, shaded):
-        h = 150
+    for v, s in zip(views, shade_mesh(mesh, views)):
         w = int(v.width * h / v.height)
         photo = cv2.resize((v.load_rgb() * 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA)
         cols.append(np.concatenate([photo, cv2.resize(s, (w, h), interpolation=cv2.INTER_AREA)], 0))
+    cols += shade_mesh(mesh, preview_cameras(scene, np.stack([mesh.vertices.min(0), mesh.vertices.max(0)]), 2 * h))
     cv2.imwrite(str(out), cv2.cvtColor(np.concatenate(cols, 1), cv2.COLOR_RGB2BGR))
 
 
@@ -139,7 +141,7 @@ def write_report(rows: dict) -> None:
             f"| {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
             f"| {r['components']} | {r['watertight']} | {dist} |"
         )
-    lines += ["", "Distances in normalised units (the object fits the unit sphere; the grid's voxel is about 0.05). A",
+    lines += ["", "Distances in normalised units (the object fits the unit sphere; a voxel is about 0.05 at 40^3, 0.02 at 96^3). A",
               "variant anchored to a point set trains on it: for sfm_anchor only the stereo distance is held out, for",
               "stereo_anchor only the SfM distance. Pictures: `<workdir>/dtu_coarse_<variant>.png`."]  # fmt: skip
     (RESULTS / "dtu_coarse.md").write_text("\n".join(lines) + "\n")
