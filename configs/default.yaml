@@ -53,6 +53,12 @@ stereo:                 # StereoPoints: plane-sweep multi-view stereo with known
   max_depth_error: 0.01 # relative depth difference of an agreeing view
   plane_chunk: 16       # planes warped at once (memory: chunk x H x W floats per buffer)
 
+visual_hull:            # VisualHull: space carving of the training masks, the classical floor (stages/visual_hull.py)
+  resolution: 128       # carving grid resolution: cube root of the number of grid points in the scene bbox
+  mask_dilation: 0      # pixels by which masks grow before carving (tolerance to mask / calibration errors)
+  truncation: 0.1       # |signed distance| is clipped to this (normalised units; the far field is unused)
+  chunk: 1048576        # grid points projected at once
+
 coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/config.py CoarseSDFConfig)
   iterations: 10000      # training iterations
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
@@ -92,6 +98,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   hull_resolution: 64    # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
   mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
+  init: sphere           # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull)
   init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
   point_weight: 0.0      # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
   free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments (> 0 runs it too)

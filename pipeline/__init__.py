@@ -35,6 +35,7 @@ from pipeline.tasks import (  # noqa: E402
     SparsePoints,
     StereoPoints,
     TrainGaussians,
+    VisualHull,
 )
 from pipeline.workflows import Ablation, Evaluate, GaussiansOnly, SDFOnly, SurfaceSplatCycle  # noqa: E402
 
@@ -43,5 +44,5 @@ logger = logging.getLogger("pipeline")
 __all__ = [
     "Ablation", "Batch", "CoarseSDF", "Evaluate", "ExpandPoses", "ExtractMesh", "FineSDF", "GaussianMesh",
     "GaussiansOnly", "NeuSG", "PrepareScene", "RenderNovelViews", "SDFOnly", "SamplePoints", "SparsePoints",
-    "StereoPoints", "SurfaceSplatCycle", "TrainGaussians",
+    "StereoPoints", "SurfaceSplatCycle", "TrainGaussians", "VisualHull",
 ]

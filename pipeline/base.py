@@ -18,6 +18,7 @@ import luigi
 
 from pipeline import artifacts
 from pipeline.config import load_config, section
+from pipeline.fingerprint import code_fingerprint
 from stages.common import InputError, ProgressFn
 
 logger = logging.getLogger("pipeline")
@@ -113,6 +114,7 @@ class StageTask(PipelineTask):
         payload = {
             "stage": type(self).__name__,
             "version": self.version,
+            "code": code_fingerprint(type(self), StageTask),
             "config": self.section_values(),
             "upstream": {k: t.signature for k, t in sorted(self.upstream().items())},
             "extra": self.extra_signature(),

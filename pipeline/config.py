@@ -25,6 +25,7 @@ SECTIONS: dict[str, str] = {
     "demo": "stages.scene.config:DemoSceneConfig",
     "sparse": "stages.sparse:SparseConfig",
     "stereo": "stages.stereo:StereoConfig",
+    "visual_hull": "stages.visual_hull:VisualHullConfig",
     "coarse_sdf": "stages.sdf.config:CoarseSDFConfig",
     "mesh": "stages.sdf.config:MeshConfig",
     "fine_sdf": "stages.sdf.config:FineSDFConfig",

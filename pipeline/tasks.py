@@ -75,6 +75,17 @@ class StereoPoints(SceneStage):
         return run_stereo_points(self.scene_dir, self.typed("stereo"), out_dir, progress, device=self.device)
 
 
+class VisualHull(SceneStage):
+    """Space carving of the training masks -> sdf.h5 (signed distance to the hull), mesh.ply (cleaned)."""
+
+    sections = ("visual_hull", "mesh")
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.visual_hull import run_visual_hull
+
+        return run_visual_hull(self.scene_dir, self.typed("visual_hull"), self.typed("mesh"), out_dir, progress)
+
+
 class CoarseSDF(SceneStage):
     """Coarse voxel SDF (Voxurf-style NeuS rendering) on the training views -> sdf.h5."""
 
@@ -84,6 +95,8 @@ class CoarseSDF(SceneStage):
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
         coarse = self.cfg.get("coarse_sdf") or {}  # raw values: scheduling never imports the stage's modules
+        if coarse.get("init", "sphere") == "visual_hull":
+            up["hull"] = self.clone(VisualHull)
         if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
             stereo = coarse.get("anchor_points", "sparse") == "stereo"
             up["anchor"] = self.clone(StereoPoints if stereo else SparsePoints)  # the anchor's points, observations
@@ -92,9 +105,12 @@ class CoarseSDF(SceneStage):
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.sdf.coarse import run_coarse_sdf
 
-        points = self.inp("anchor") / "points3D.ply" if "anchor" in self.upstream() else None
+        up = self.upstream()
+        points = self.inp("anchor") / "points3D.ply" if "anchor" in up else None
+        hull = self.inp("hull") / "sdf.h5" if "hull" in up else None
         return run_coarse_sdf(
-            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, anchor_points=points
+            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, anchor_points=points,
+            init_sdf=hull,
         )
 
 

@@ -21,7 +21,7 @@ from pipeline.tasks import (
 from stages.common import ProgressFn
 
 # method name -> (stage producing mesh.ply or None, stage producing renders/test/ or None)
-METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg")
+METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg", "visual_hull")
 
 
 class Evaluate(SceneStage):
@@ -46,6 +46,10 @@ class Evaluate(SceneStage):
             from pipeline.tasks import ExtractMesh
 
             return self.clone(ExtractMesh), self.clone(CoarseSDF)
+        if self.method == "visual_hull":
+            from pipeline.tasks import VisualHull
+
+            return self.clone(VisualHull), None
         from pipeline.neusg import NeuSG
 
         task = self.clone(NeuSG)
@@ -212,6 +216,7 @@ class GaussiansOnly(StageTask):
 
 # label, method, cycle, extra overrides
 ABLATION_ROWS: list[tuple[str, str, int, str]] = [
+    ("Visual hull (mask carving)", "visual_hull", 1, ""),
     ("SDF only (Voxurf-like)", "sdf_only", 1, ""),
     ("3DGS only (GOF-like, COLMAP init)", "gaussians_only", 1, "sample_points.init=colmap"),
     ("SurfaceSplat, 1 cycle", "surfacesplat", 1, ""),

@@ -68,13 +68,18 @@ class View:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
     def load_mask(self) -> Optional[np.ndarray]:
-        """[H, W] bool object mask, or None when the view has none."""
+        """[H, W] bool object mask (coverage above one half), or None when the view has none."""
+        coverage = self.load_coverage()
+        return None if coverage is None else coverage > 0.5
+
+    def load_coverage(self) -> Optional[np.ndarray]:
+        """[H, W] float32 object coverage in [0, 1] (the anti-aliased mask), or None when the view has none."""
         if self.mask is None:
             return None
         m = cv2.imread(str(self.mask), cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise InputError(self.mask, "unreadable or corrupt mask")
-        return m > 127
+        return m.astype(np.float32) / 255.0
 
     def load_normal(self) -> Optional[np.ndarray]:
         """[H, W, 3] float32 unit normals in the camera frame, or None."""

@@ -14,8 +14,9 @@ from stages.scene.model import Scene
 from stages.sdf.anchor import PointAnchor
 from stages.sdf.bbox import visual_hull
 from stages.sdf.color import ColorModel
-from stages.sdf.config import AnchorPoints, CoarseSDFConfig
-from stages.sdf.grid import GridGeometry, sphere_sdf
+from stages.sdf.config import AnchorPoints, CoarseSDFConfig, SDFInit
+from stages.sdf.grid import GridGeometry, resample, sphere_sdf
+from stages.sdf.io import read_sdf_h5
 from stages.sdf.model import SDFModel
 from stages.sdf.rays import PixelPool
 from stages.sdf.train import Trainer
@@ -48,8 +49,11 @@ def load_train_scene(scene_dir: Path) -> Scene:
     return scene
 
 
-def initial_model(scene: Scene, cfg: CoarseSDFConfig, device: torch.device) -> tuple[SDFModel, bool]:
-    """Sphere SDF inside the visual-hull bbox; points outside the hull are held positive and never sampled.
+def initial_model(
+    scene: Scene, cfg: CoarseSDFConfig, device: torch.device, init_sdf: Optional[Path] = None
+) -> tuple[SDFModel, bool]:
+    """Sphere SDF (or the resampled ``init_sdf``) inside the visual-hull bbox; points outside the hull are held
+    positive and never sampled.
 
     Returns the model and whether the hull was carved from masks.
     """
@@ -60,7 +64,15 @@ def initial_model(scene: Scene, cfg: CoarseSDFConfig, device: torch.device) -> t
     inside = hull.on_grid(geom, device)  # [V]
     centre = hull.bbox.mean(0)
     radius = cfg.init_radius * float(np.min(hull.bbox[1] - hull.bbox[0])) / 2
-    sdf = sphere_sdf(geom, centre, radius, device).view(-1)
+    if cfg.init == "visual_hull":
+        if init_sdf is None:
+            raise ValueError("coarse_sdf.init=visual_hull needs the VisualHull stage's sdf.h5")
+        vol = read_sdf_h5(init_sdf)
+        sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).view(-1)
+    elif cfg.init == "sphere":
+        sdf = sphere_sdf(geom, centre, radius, device).view(-1)
+    else:
+        raise ValueError(f"coarse_sdf.init must be one of {get_args(SDFInit)}, not {cfg.init!r}")
     sdf = torch.where(inside, sdf, sdf.clamp(min=geom.voxel_size))
     torch.manual_seed(cfg.seed)
     color = ColorModel(
@@ -86,6 +98,7 @@ def run_coarse_sdf(
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
     anchor_points: Optional[Path] = None,
+    init_sdf: Optional[Path] = None,
 ) -> CoarseSDFResult:
     """Train a coarse SDF grid on the training views of a prepared scene.
 
@@ -98,6 +111,7 @@ def run_coarse_sdf(
         device: torch device (default CPU).
         anchor_points: ``points3D.ply`` of SparsePoints or StereoPoints, the anchor's points, with its
             ``observations.npz`` beside it (needed when ``cfg.point_weight`` or ``cfg.free_space_weight`` is > 0).
+        init_sdf: ``sdf.h5`` of the VisualHull stage (needed when ``cfg.init`` is ``visual_hull``).
 
     Returns:
         The run's key figures.
@@ -105,7 +119,7 @@ def run_coarse_sdf(
     device = device or torch.device("cpu")
     out_dir = Path(out_dir)
     scene = load_train_scene(scene_dir)
-    model, from_masks = initial_model(scene, cfg, device)
+    model, from_masks = initial_model(scene, cfg, device, init_sdf)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
     anchor = None
     if cfg.anchor_points not in get_args(AnchorPoints):
