@@ -1,9 +1,9 @@
 """Code fingerprints: a hash of the source a stage runs, so that editing a stage's code re-runs it (and only it and
 its dependants).
 
-A task's code is the source of its class (and of the classes it inherits from, up to ``StageTask``), the module-level
-functions of its module that the class calls, and every project module (``stages.*``, ``pipeline.*``) these import,
-followed transitively through the imports of those modules (static, from the AST: imports inside functions count).
+A task's code is the source of its class (and of the classes it inherits from, up to ``StageTask``), the project
+functions the class refers to by name, and every ``stages`` module these import, followed transitively through the
+imports of those modules (static, from the AST: imports inside functions count).
 Computed once per process per class.
 """
 from __future__ import annotations
@@ -18,12 +18,13 @@ from pathlib import Path
 from typing import Iterable
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("stages", "pipeline")
+PACKAGES = ("stages", "pipeline")  # project packages: their functions called by a task class are part of its code
+FOLLOWED = ("stages",)  # packages whose imports are followed (pipeline's task modules import every stage lazily)
 
 
 def module_file(name: str) -> Path | None:
     """Source file of a project module name (``stages.sdf.grid`` -> stages/sdf/grid.py), or None."""
-    if name.split(".")[0] not in PACKAGES:
+    if name.split(".")[0] not in FOLLOWED:
         return None
     base = ROOT.joinpath(*name.split("."))
     for path in (base.with_suffix(".py"), base / "__init__.py"):
@@ -33,7 +34,11 @@ def module_file(name: str) -> Path | None:
 
 
 def imported_modules(tree: ast.AST, current: str) -> set[str]:
-    """Project modules imported anywhere in ``tree`` (``current``: the module's name, for relative imports)."""
+    """Project modules imported anywhere in ``tree`` (``current``: the module's name, for relative imports).
+
+    ``import a.b`` and ``from a.b import c`` name ``a.b`` (or the submodule ``a.b.c`` when ``c`` is one), not the
+    packages above it: a package's ``__init__`` counts only when it is what is imported from.
+    """
     out: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -43,15 +48,11 @@ def imported_modules(tree: ast.AST, current: str) -> set[str]:
             if node.level:
                 pkg = current.split(".")[: -node.level]
                 base = ".".join([*pkg, base] if base else pkg)
-            names = [base] + [f"{base}.{a.name}" for a in node.names]  # `from pkg import module` names a module
+            subs = [f"{base}.{a.name}" for a in node.names if module_file(f"{base}.{a.name}") is not None]
+            names = subs if len(subs) == len(node.names) else [base, *subs]
         else:
             continue
-        for name in names:
-            parts = name.split(".")
-            for i in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__, a/b/__init__ too
-                prefix = ".".join(parts[:i])
-                if module_file(prefix) is not None:
-                    out.add(prefix)
+        out |= {name for name in names if module_file(name) is not None}
     return out
 
 
@@ -78,38 +79,40 @@ def modules_closure(names: Iterable[str]) -> set[str]:
     return out
 
 
-def _class_sources(cls: type, stop: type) -> list[str]:
-    """Source text of ``cls`` and of its bases below ``stop`` (project classes only)."""
-    sources = []
+def _task_code(cls: type, stop: type) -> tuple[list[str], set[str]]:
+    """Source texts of ``cls``, its bases below ``stop`` and the project functions they name; modules they import."""
+    texts: list[str] = []
+    modules: set[str] = set()
     for klass in cls.__mro__:
         if klass is stop or not issubclass(klass, stop) or klass.__module__.split(".")[0] not in PACKAGES:
             continue
-        sources.append(textwrap.dedent(inspect.getsource(klass)))
-    return sources
+        src = textwrap.dedent(inspect.getsource(klass))
+        texts.append(src)
+        tree = ast.parse(src)
+        modules |= imported_modules(tree, klass.__module__)
+        module = sys.modules[klass.__module__]
+        for name in sorted({n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}):
+            fn = getattr(module, name, None)
+            if inspect.isfunction(fn) and fn.__module__.split(".")[0] in PACKAGES:
+                fn_src = textwrap.dedent(inspect.getsource(fn))
+                texts.append(fn_src)
+                modules |= imported_modules(ast.parse(fn_src), fn.__module__)
+    return texts, modules
+
+
+def code_modules(cls: type, stop: type) -> list[str]:
+    """The ``stages`` modules whose source is part of the code fingerprint of task class ``cls`` (sorted)."""
+    return sorted(modules_closure(_task_code(cls, stop)[1]))
 
 
 @functools.lru_cache(maxsize=None)
 def code_fingerprint(cls: type, stop: type) -> str:
     """Hash of the code run by task class ``cls`` (see the module docstring); ``stop``: the base not included."""
-    texts = _class_sources(cls, stop)
-    modules: set[str] = set()
-    for klass in cls.__mro__:
-        if klass is stop or not issubclass(klass, stop):
-            continue
-        module = sys.modules[klass.__module__]
-        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        called = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
-        for name in sorted(called):
-            fn = getattr(module, name, None)
-            if inspect.isfunction(fn) and fn.__module__ == module.__name__:
-                src = textwrap.dedent(inspect.getsource(fn))
-                texts.append(src)
-                tree = ast.Module(body=[*tree.body, *ast.parse(src).body], type_ignores=[])
-        modules |= imported_modules(tree, module.__name__)
+    texts, _ = _task_code(cls, stop)
     h = hashlib.sha256()
     for text in texts:
         h.update(text.encode())
-    for name in sorted(modules_closure(modules)):
+    for name in code_modules(cls, stop):
         path = module_file(name)
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")  # type: ignore[union-attr]
     return h.hexdigest()[:16]

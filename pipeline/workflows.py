@@ -17,6 +17,7 @@ from pipeline.tasks import (
     PrepareScene,
     SceneStage,
     TrainGaussians,
+    VisualHull,
 )
 from stages.common import ProgressFn
 
@@ -47,8 +48,6 @@ class Evaluate(SceneStage):
 
             return self.clone(ExtractMesh), self.clone(CoarseSDF)
         if self.method == "visual_hull":
-            from pipeline.tasks import VisualHull
-
             return self.clone(VisualHull), None
         from pipeline.neusg import NeuSG
 
@@ -70,8 +69,11 @@ class Evaluate(SceneStage):
         up = self.upstream()
         mesh = self.inp("mesh") / "mesh.ply" if "mesh" in up else None
         renders = self.inp("renders") / "renders" / "test" if "renders" in up else None
+        reference = self.method == "visual_hull"  # a reference row: a scene without masks has no hull to score
+        if reference and mesh is not None and not mesh.exists():
+            mesh = None
         return run_evaluate(self.scene_dir, self.typed("evaluate"), out_dir, mesh=mesh, renders_dir=renders,
-                            progress=progress)
+                            progress=progress, allow_empty=reference)
 
     def summary(self) -> dict[str, Any]:
         """Headline numbers of a completed evaluation (first F-score threshold)."""
@@ -155,6 +157,8 @@ class SurfaceSplatCycle(_Published):
             up[f"fine_{k}"] = self.clone(FineSDF, cycle=k)
             up[f"gaussians_{k}"] = self.clone(TrainGaussians, cycle=k)
         up["coarse"] = self.clone(CoarseSDF)
+        up["hull"] = self.clone(VisualHull)  # the classical floor, a row of the report
+        up["eval_hull"] = self.clone(Evaluate, method="visual_hull")
         return up
 
     def section_values(self) -> dict[str, Any]:
@@ -177,6 +181,9 @@ class SurfaceSplatCycle(_Published):
             for k in range(1, self.n_cycles + 1)
         ]
         entries[0].logs["coarse SDF"] = self.inp("coarse") / "log.csv"
+        hull_mesh = self.inp("hull") / "mesh.ply"
+        entries.insert(0, ReportEntry(label="Visual hull (mask carving)", metrics=self.inp("eval_hull") / "metrics.json",
+                                      mesh=hull_mesh if hull_mesh.exists() else None))  # fmt: skip
         return run_report(self.scene_dir_path, entries, out_dir / "report", progress=progress)
 
     @property

@@ -144,20 +144,23 @@ def run_visual_hull(
     """Carve the training masks of a prepared scene into ``sdf.h5`` and extract ``mesh_raw.ply`` / ``mesh.ply``.
 
     Args:
-        scene_dir: prepared scene folder (``scene.json``); every training view used must have a mask.
+        scene_dir: prepared scene folder (``scene.json``); training views without a mask do not carve.
         cfg: carving settings.
         mesh_cfg: marching-cubes resolution and cleaning (as ExtractMesh).
         out_dir: existing folder for the artifacts (normalised scene coordinates).
         progress: progress callback.
 
+    Without any masked training view nothing is written and the result has ``n_views == 0``.
+
     Raises:
-        InputError: when no training view has a mask, or nothing survives the carving.
+        InputError: when nothing survives the carving.
     """
     out_dir = Path(out_dir)
     scene = Scene.load(scene_dir)
     views = [v for v in scene.train_views if v.mask is not None]
-    if not views:
-        raise InputError(Path(scene_dir) / "scene.json", "the visual hull needs masks, and no training view has one")
+    if not views:  # a valid, empty result: the report and the ablation show the row as not applicable
+        logger.warning("visual hull: no training view has a mask; nothing to carve (no sdf.h5, no mesh)")
+        return VisualHullResult([], 0.0, 0, 0.0, {})
     if len(views) < len(scene.train_views):
         logger.warning("visual hull: %d of %d training views have no mask and do not carve",
                        len(scene.train_views) - len(views), len(scene.train_views))  # fmt: skip

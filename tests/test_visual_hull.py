@@ -9,7 +9,6 @@ import pytest
 import torch
 import trimesh
 
-from stages.common import InputError
 from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, MeshConfig
 from stages.sdf.coarse import initial_model
@@ -72,14 +71,15 @@ def test_run_visual_hull_writes_a_closed_mesh_near_the_sphere(sphere_dir, tmp_pa
     assert json.dumps(dataclasses.asdict(res))  # the manifest's figures are JSON
 
 
-def test_visual_hull_needs_masks(tmp_path):
+def test_visual_hull_without_masks_is_an_empty_result(tmp_path):
     root = write_sphere_scene(tmp_path / "s", n_train=4, n_test=1, resolution=24)
     scene = Scene.load(root)
     for v in scene.views:
         v.mask = None
     scene.save()
-    with pytest.raises(InputError, match="needs masks"):
-        run_visual_hull(root, VisualHullConfig(resolution=24), MeshConfig(resolution=24), tmp_path / "out")
+    (tmp_path / "out").mkdir()
+    res = run_visual_hull(root, VisualHullConfig(resolution=24), MeshConfig(resolution=24), tmp_path / "out")
+    assert res.n_views == 0 and not any((tmp_path / "out").iterdir())
 
 
 def test_coarse_sdf_starts_from_the_hull(sphere_dir, tmp_path):

@@ -108,6 +108,7 @@ def run_evaluate(
     renders_dir: Optional[Path] = None,
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
+    allow_empty: bool = False,
 ) -> EvaluateResult:
     """Evaluate a mesh and/or held-out renders of a prepared scene; writes ``out_dir/metrics.json``.
 
@@ -119,11 +120,13 @@ def run_evaluate(
         renders_dir: folder of ``<view name>.png`` renders of the test views (None: no image metrics).
         progress: progress callback.
         device: where LPIPS runs (CPU when None).
+        allow_empty: write a ``metrics.json`` without numbers (and its reason) instead of raising when there is
+            nothing to evaluate (a reference row such as the visual hull of a scene without masks or ground truth).
 
     Returns:
         the key figures (means) of ``metrics.json``.
     """
-    if mesh is None and renders_dir is None:
+    if mesh is None and renders_dir is None and not allow_empty:
         raise InputError(scene_dir, "nothing to evaluate: give a mesh and/or a renders folder")
     scene = Scene.load(scene_dir)
     progress(0.0, "mesh metrics")
@@ -132,9 +135,12 @@ def run_evaluate(
     images_part = None
     if renders_dir is not None:
         images_part = evaluate_images(scene, Path(renders_dir), cfg, device or torch.device("cpu"), progress)
-    if mesh_part is None and images_part is None:
-        raise InputError(Path(scene_dir) / "scene.json", "no ground-truth mesh and no renders: nothing was evaluated")
     metrics = {"scene": scene.name, "units": "world", "scale": scene.scale, "mesh": mesh_part, "images": images_part}
+    if mesh_part is None and images_part is None:
+        reason = "no mesh and no renders" if mesh is None and renders_dir is None else "no ground-truth mesh and no renders"
+        if not allow_empty:
+            raise InputError(Path(scene_dir) / "scene.json", f"{reason}: nothing was evaluated")
+        metrics["skipped"] = reason
     (Path(out_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1))
     progress(1.0, "metrics written")
 

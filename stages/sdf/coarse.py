@@ -67,6 +67,9 @@ def initial_model(
     if cfg.init == "visual_hull":
         if init_sdf is None:
             raise ValueError("coarse_sdf.init=visual_hull needs the VisualHull stage's sdf.h5")
+        if not Path(init_sdf).exists():
+            raise InputError(scene.root / "scene.json", "coarse_sdf.init=visual_hull needs masks, and no training "
+                             "view has one (use coarse_sdf.init=sphere)")  # fmt: skip
         vol = read_sdf_h5(init_sdf)
         sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).view(-1)
     elif cfg.init == "sphere":
