@@ -8,10 +8,10 @@ Computed once per process per class.
 """
 from __future__ import annotations
 
-import ast
 import functools
 import hashlib
 import inspect
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -33,27 +33,38 @@ def module_file(name: str) -> Path | None:
     return None
 
 
-def imported_modules(tree: ast.AST, current: str) -> set[str]:
-    """Project modules imported anywhere in ``tree`` (``current``: the module's name, for relative imports).
+# `import a.b as c, d` or `from .a import (b, c)` at the start of a line (in functions too; docstrings may add
+# harmless extra names): a regular expression is ~50x faster than walking the AST of every module.
+_IMPORT = re.compile(r"^[ \t]*(?:from[ \t]+(\.*[\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n#]*)|import[ \t]+([^\n#]*))", re.M)
+
+
+def imported_modules(source: str, current: str) -> set[str]:
+    """Project modules imported anywhere in ``source`` (``current``: the module's name, for relative imports).
 
     ``import a.b`` and ``from a.b import c`` name ``a.b`` (or the submodule ``a.b.c`` when ``c`` is one), not the
     packages above it: a package's ``__init__`` counts only when it is what is imported from.
     """
     out: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                pkg = current.split(".")[: -node.level]
-                base = ".".join([*pkg, base] if base else pkg)
-            subs = [f"{base}.{a.name}" for a in node.names if module_file(f"{base}.{a.name}") is not None]
-            names = subs if len(subs) == len(node.names) else [base, *subs]
+    for base, names, plain in _IMPORT.findall(source):
+        if plain:
+            candidates = [part.split()[0] for part in plain.split(",") if part.strip()]
         else:
-            continue
-        out |= {name for name in names if module_file(name) is not None}
+            level = len(base) - len(base.lstrip("."))
+            base = base.lstrip(".")
+            if level:
+                pkg = current.split(".")[:-level]
+                base = ".".join([*pkg, base] if base else pkg)
+            items = [part.split()[0] for part in names.strip("() \n").replace("\n", " ").split(",") if part.strip()]
+            subs = [f"{base}.{item}" for item in items if module_file(f"{base}.{item}") is not None]
+            candidates = subs if len(subs) == len(items) else [base, *subs]
+        out |= {name for name in candidates if module_file(name) is not None}
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def _direct_imports(name: str) -> frozenset[str]:
+    path = module_file(name)
+    return frozenset(imported_modules(path.read_text(), name)) if path is not None else frozenset()
 
 
 @functools.lru_cache(maxsize=None)
@@ -62,12 +73,9 @@ def _module_closure(name: str) -> frozenset[str]:
     todo = [name]
     while todo:
         mod = todo.pop()
-        if mod in seen:
-            continue
-        seen.add(mod)
-        path = module_file(mod)
-        if path is not None:
-            todo += imported_modules(ast.parse(path.read_text()), mod) - seen
+        if mod not in seen:
+            seen.add(mod)
+            todo += _direct_imports(mod) - seen
     return frozenset(seen)
 
 
@@ -79,8 +87,10 @@ def modules_closure(names: Iterable[str]) -> set[str]:
     return out
 
 
-def _task_code(cls: type, stop: type) -> tuple[list[str], set[str]]:
-    """Source texts of ``cls``, its bases below ``stop`` and the project functions they name; modules they import."""
+@functools.lru_cache(maxsize=None)
+def _task_code(cls: type, stop: type) -> tuple[tuple[str, ...], frozenset[str]]:
+    """Source texts of ``cls``, its bases below ``stop`` and the project functions they name; the ``stages``
+    modules they run (transitively)."""
     texts: list[str] = []
     modules: set[str] = set()
     for klass in cls.__mro__:
@@ -88,31 +98,30 @@ def _task_code(cls: type, stop: type) -> tuple[list[str], set[str]]:
             continue
         src = textwrap.dedent(inspect.getsource(klass))
         texts.append(src)
-        tree = ast.parse(src)
-        modules |= imported_modules(tree, klass.__module__)
+        modules |= imported_modules(src, klass.__module__)
         module = sys.modules[klass.__module__]
-        for name in sorted({n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}):
+        for name in sorted(set(re.findall(r"\b[A-Za-z_]\w*\b", src))):
             fn = getattr(module, name, None)
             if inspect.isfunction(fn) and fn.__module__.split(".")[0] in PACKAGES:
                 fn_src = textwrap.dedent(inspect.getsource(fn))
                 texts.append(fn_src)
-                modules |= imported_modules(ast.parse(fn_src), fn.__module__)
-    return texts, modules
+                modules |= imported_modules(fn_src, fn.__module__)
+    return tuple(texts), frozenset(modules_closure(modules))
 
 
 def code_modules(cls: type, stop: type) -> list[str]:
     """The ``stages`` modules whose source is part of the code fingerprint of task class ``cls`` (sorted)."""
-    return sorted(modules_closure(_task_code(cls, stop)[1]))
+    return sorted(_task_code(cls, stop)[1])
 
 
 @functools.lru_cache(maxsize=None)
 def code_fingerprint(cls: type, stop: type) -> str:
     """Hash of the code run by task class ``cls`` (see the module docstring); ``stop``: the base not included."""
-    texts, _ = _task_code(cls, stop)
+    texts, modules = _task_code(cls, stop)
     h = hashlib.sha256()
     for text in texts:
         h.update(text.encode())
-    for name in code_modules(cls, stop):
+    for name in sorted(modules):
         path = module_file(name)
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")  # type: ignore[union-attr]
     return h.hexdigest()[:16]

@@ -95,7 +95,7 @@ class CoarseSDF(SceneStage):
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
         coarse = self.cfg.get("coarse_sdf") or {}  # raw values: scheduling never imports the stage's modules
-        if coarse.get("init", "sphere") == "visual_hull":
+        if coarse.get("init", "auto") != "sphere":
             up["hull"] = self.clone(VisualHull)
         if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
             stereo = coarse.get("anchor_points", "sparse") == "stereo"

@@ -117,7 +117,8 @@ def test_ablation_table_has_every_row(one_cycle: Path) -> None:
 
     assert set(rows) == {label for label, *_ in ABLATION_ROWS + NEUSG_ROWS}
     for label, method, *_ in ABLATION_ROWS + NEUSG_ROWS:
-        assert float(rows[label]["psnr"]) > 5, label
+        if method != "visual_hull":  # the hull has a mesh, no renders
+            assert float(rows[label]["psnr"]) > 5, label
         if method != "gaussians":
             assert float(rows[label]["chamfer"]) > 0, label
 
@@ -130,7 +131,10 @@ def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> 
                                   workdir=str(tmp_path))  # fmt: skip
     stereo = pipeline.CoarseSDF(scene="demo", config="configs/tiny.yaml", workdir=str(tmp_path),
                                 set="coarse_sdf.free_space_weight=0.1 coarse_sdf.anchor_points=stereo")  # fmt: skip
-    assert set(plain.upstream()) == {"scene"}
+    assert set(plain.upstream()) == {"scene", "hull"}  # coarse_sdf.init: auto starts from the hull
+    sphere = pipeline.CoarseSDF(scene="demo", config="configs/tiny.yaml", set="coarse_sdf.init=sphere",
+                                workdir=str(tmp_path))  # fmt: skip
+    assert set(sphere.upstream()) == {"scene"}
     assert isinstance(anchored.upstream()["anchor"], pipeline.SparsePoints)
     assert isinstance(stereo.upstream()["anchor"], pipeline.StereoPoints)
     assert len({plain.signature, anchored.signature, stereo.signature}) == 3

@@ -27,11 +27,12 @@ def test_each_stage_module_is_read_by_the_stages_that_run_it():
 
 @pytest.fixture
 def fresh_caches():
-    fp.code_fingerprint.cache_clear()
-    fp._module_closure.cache_clear()
+    caches = (fp.code_fingerprint, fp._task_code, fp._module_closure, fp._direct_imports)
+    for cache in caches:
+        cache.cache_clear()
     yield
-    fp.code_fingerprint.cache_clear()
-    fp._module_closure.cache_clear()
+    for cache in caches:
+        cache.cache_clear()
 
 
 def test_editing_a_module_changes_exactly_its_readers_fingerprints(tmp_path, monkeypatch, fresh_caches):
@@ -41,7 +42,7 @@ def test_editing_a_module_changes_exactly_its_readers_fingerprints(tmp_path, mon
     edited.write_text(edited.read_text() + "\n# an edit\n")
     original = fp.module_file
     monkeypatch.setattr(fp, "module_file", lambda name: edited if name == "stages.sdf.mesh" else original(name))
-    fp.code_fingerprint.cache_clear()
+    fp.code_fingerprint.cache_clear()  # what the file says is read again; which modules import which is unchanged
     after = {name: fp.code_fingerprint(cls, StageTask) for name, cls in TASKS.items()}
     changed = {name for name in TASKS if before[name] != after[name]}
     assert changed == readers("stages.sdf.mesh")

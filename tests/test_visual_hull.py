@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 
+from stages.common import InputError
 from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, MeshConfig
 from stages.sdf.coarse import initial_model
@@ -86,7 +87,8 @@ def test_coarse_sdf_starts_from_the_hull(sphere_dir, tmp_path):
     run_visual_hull(sphere_dir, VisualHullConfig(resolution=48), MeshConfig(resolution=48), tmp_path)
     scene = Scene.load(sphere_dir)
     cfg = CoarseSDFConfig(resolution=32, hull_resolution=32, net_width=16, net_depth=1, feature_channels=4)
-    sphere_init, _ = initial_model(scene, cfg, torch.device("cpu"))
+    sphere_init, _ = initial_model(scene, dataclasses.replace(cfg, init="sphere"), torch.device("cpu"),
+                                   tmp_path / "sdf.h5")  # fmt: skip
     hull_init, _ = initial_model(scene, dataclasses.replace(cfg, init="visual_hull"), torch.device("cpu"),
                                  tmp_path / "sdf.h5")  # fmt: skip
     rng = np.random.default_rng(1)
@@ -98,5 +100,12 @@ def test_coarse_sdf_starts_from_the_hull(sphere_dir, tmp_path):
 
     assert at_surface(hull_init) < 0.5 * at_surface(sphere_init)  # the hull hugs the sphere more closely
     assert at_surface(hull_init) < 0.2 * hull_init.geom.voxel_size
+    auto, _ = initial_model(scene, cfg, torch.device("cpu"), tmp_path / "sdf.h5")  # the default: the hull if any
+    assert torch.equal(auto.sdf, hull_init.sdf)
+    no_masks, _ = initial_model(scene, cfg, torch.device("cpu"), tmp_path / "missing.h5")
+    assert torch.equal(no_masks.sdf, initial_model(scene, dataclasses.replace(cfg, init="sphere"),
+                                                   torch.device("cpu"))[0].sdf)  # fmt: skip
     with pytest.raises(ValueError, match="VisualHull"):
         initial_model(scene, dataclasses.replace(cfg, init="visual_hull"), torch.device("cpu"))
+    with pytest.raises(InputError, match="needs masks"):
+        initial_model(scene, dataclasses.replace(cfg, init="visual_hull"), torch.device("cpu"), tmp_path / "x.h5")

@@ -64,26 +64,27 @@ def initial_model(
     inside = hull.on_grid(geom, device)  # [V]
     centre = hull.bbox.mean(0)
     radius = cfg.init_radius * float(np.min(hull.bbox[1] - hull.bbox[0])) / 2
-    if cfg.init == "visual_hull":
-        if init_sdf is None:
-            raise ValueError("coarse_sdf.init=visual_hull needs the VisualHull stage's sdf.h5")
-        if not Path(init_sdf).exists():
-            raise InputError(scene.root / "scene.json", "coarse_sdf.init=visual_hull needs masks, and no training "
-                             "view has one (use coarse_sdf.init=sphere)")  # fmt: skip
-        vol = read_sdf_h5(init_sdf)
-        sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).view(-1)
-    elif cfg.init == "sphere":
-        sdf = sphere_sdf(geom, centre, radius, device).view(-1)
-    else:
+    if cfg.init not in get_args(SDFInit):
         raise ValueError(f"coarse_sdf.init must be one of {get_args(SDFInit)}, not {cfg.init!r}")
+    if cfg.init == "visual_hull" and init_sdf is None:
+        raise ValueError("coarse_sdf.init=visual_hull needs the VisualHull stage's sdf.h5 (init_sdf)")
+    use_hull = cfg.init != "sphere" and init_sdf is not None and Path(init_sdf).exists()
+    if cfg.init == "visual_hull" and not use_hull:
+        raise InputError(scene.root / "scene.json", "coarse_sdf.init=visual_hull needs masks, and no training "
+                         "view has one (use coarse_sdf.init=sphere or auto)")  # fmt: skip
+    if use_hull:
+        vol = read_sdf_h5(init_sdf)  # type: ignore[arg-type]
+        sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).view(-1)
+    else:
+        sdf = sphere_sdf(geom, centre, radius, device).view(-1)
     sdf = torch.where(inside, sdf, sdf.clamp(min=geom.voxel_size))
     torch.manual_seed(cfg.seed)
     color = ColorModel(
         "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent,
     ).to(device)
-    logger.info("coarse SDF grid %s, voxel %.4f, hull from %s", geom.shape, geom.voxel_size,
-                "masks" if hull.from_masks else "frustums")  # fmt: skip
+    logger.info("coarse SDF grid %s, voxel %.4f, hull from %s, initialised from %s", geom.shape, geom.voxel_size,
+                "masks" if hull.from_masks else "frustums", "the visual hull" if use_hull else "a sphere")  # fmt: skip
     return SDFModel(
         geom=geom,
         sdf=sdf[:, None].contiguous(),
@@ -114,7 +115,8 @@ def run_coarse_sdf(
         device: torch device (default CPU).
         anchor_points: ``points3D.ply`` of SparsePoints or StereoPoints, the anchor's points, with its
             ``observations.npz`` beside it (needed when ``cfg.point_weight`` or ``cfg.free_space_weight`` is > 0).
-        init_sdf: ``sdf.h5`` of the VisualHull stage (needed when ``cfg.init`` is ``visual_hull``).
+        init_sdf: ``sdf.h5`` of the VisualHull stage (needed for ``cfg.init == "visual_hull"``; with ``auto`` the
+            sphere stands in when it is None or absent, as for a scene without masks).
 
     Returns:
         The run's key figures.

@@ -7,7 +7,7 @@ from typing import Literal
 RgbLoss = Literal["mse", "l1"]
 GradientMode = Literal["central", "trilinear"]
 AnchorPoints = Literal["sparse", "stereo"]
-SDFInit = Literal["sphere", "visual_hull"]
+SDFInit = Literal["auto", "sphere", "visual_hull"]
 
 
 @dataclass
@@ -58,7 +58,7 @@ class CoarseSDFConfig(SDFTrainConfig):
     hull_resolution: int = 64  # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
     mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
-    init: SDFInit = "sphere"  # initial SDF: a sphere, or the signed distance to the visual hull (VisualHull stage)
+    init: SDFInit = "auto"  # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist)
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
     point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
     free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
