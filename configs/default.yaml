@@ -75,7 +75,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   tv_sdf_weight: 0.1     # weight of the total-variation gradient on the SDF grid (added to touched voxels)
   tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
-  eikonal_weight: 0.0    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+  eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
@@ -124,7 +124,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   tv_sdf_weight: 0.05    # weight of the total-variation gradient on the SDF grid
   tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
-  eikonal_weight: 0.0    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+  eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)

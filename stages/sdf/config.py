@@ -29,7 +29,7 @@ class SDFTrainConfig:
     tv_sdf_weight: float = 0.1  # weight of the total-variation gradient on the SDF grid (added to touched voxels)
     tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
     tv_feature_weight: float = 0.0  # weight of the total-variation gradient on the feature grid
-    eikonal_weight: float = 0.0  # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
+    eikonal_weight: float = 0.1  # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
     mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)
     normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
     fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
