@@ -86,7 +86,7 @@ def metrics_row(task: Any) -> dict[str, Optional[float]]:
 
 
 def picture(scene_task: Any, meshes: list[tuple[str, Path]], out: Path) -> None:
-    """Every mesh from the report's 4 preview directions (rows), ground truth first, labelled, as one PNG."""
+    """Every mesh from the report's 4 preview directions (rows), ground truth first, labelled, as one JPEG."""
     import cv2
 
     from stages.report import load_mesh, preview_cameras, shade_mesh
@@ -106,7 +106,8 @@ def picture(scene_task: Any, meshes: list[tuple[str, Path]], out: Path) -> None:
         cv2.putText(strip, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         strips.append(strip)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), cv2.cvtColor(np.concatenate(strips, 0), cv2.COLOR_RGB2BGR)):
+    image = cv2.cvtColor(np.concatenate(strips, 0), cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(out), image, [cv2.IMWRITE_JPEG_QUALITY, 88]):
         raise OSError(f"{out}: could not write the picture")
 
 
@@ -205,7 +206,7 @@ def main() -> None:
                     continue
                 meshes = [(m, t.upstream()["mesh"].folder.root / "mesh.ply") for m, t in done
                           if "mesh" in t.upstream()]  # fmt: skip
-                picture(done[0][1].upstream()["scene"], meshes, args.results / "quality" / f"{name}_{views}.png")
+                picture(done[0][1].upstream()["scene"], meshes, args.results / "quality" / f"{name}_{views}.jpg")
 
     meta = {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "config": args.config, "set": args.set,
             "machine": "shared 2-core CPU", "wall_s": round(elapsed, 1)}  # fmt: skip
