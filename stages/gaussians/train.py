@@ -286,7 +286,7 @@ class GaussianTrainer:
 
     def load_checkpoint(self, path: Path) -> None:
         """Resume from a checkpoint written by :meth:`save_checkpoint`."""
-        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
+        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
 
 
 def write_log(path: Path, rows: list[dict[str, float]]) -> None:

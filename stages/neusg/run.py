@@ -131,7 +131,7 @@ class JointRun:
         path = self.out_dir / CHECKPOINT
         if not path.exists():
             return
-        state = torch.load(path, map_location=self.gs.device, weights_only=False)
+        state = torch.load(path, map_location=self.gs.device, weights_only=True)
         self.gs.load_state_dict(state["gaussians"])
         self.phases_done = list(state["phases_done"])
         self.rows = list(state["rows"])

@@ -68,7 +68,7 @@ def carry_over_color(color: ColorModel, color_pt: Path) -> int:
     """
     if not Path(color_pt).exists():
         return 0
-    saved = torch.load(color_pt, map_location="cpu", weights_only=False)["state_dict"]
+    saved = torch.load(color_pt, map_location="cpu", weights_only=True)["state_dict"]
     own = color.state_dict()
     match = {k: v for k, v in saved.items() if k in own and own[k].shape == v.shape}
     color.load_state_dict({**own, **match})

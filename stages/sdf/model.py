@@ -59,7 +59,7 @@ def load_color(path: Path, device: torch.device) -> ColorModel:
     """Read ``color.pt`` written by :func:`save_color`."""
     if not Path(path).exists():
         raise InputError(path, "colour model missing")
-    data = torch.load(path, map_location=device, weights_only=False)
+    data = torch.load(path, map_location=device, weights_only=True)
     color = ColorModel(**data["hparams"]).to(device)
     color.load_state_dict(data["state_dict"])
     return color.eval()

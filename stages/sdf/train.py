@@ -295,7 +295,7 @@ class Trainer:
         path = out_dir / CHECKPOINT
         if not path.exists():
             return False
-        self.load_state_dict(torch.load(path, map_location=self.model.device, weights_only=False))
+        self.load_state_dict(torch.load(path, map_location=self.model.device, weights_only=True))
         logger.info("resumed %s at iteration %d", path, self.iteration)
         return True
 
