@@ -3,6 +3,7 @@
     surfacesplat run SurfaceSplatCycle --scene demo --config configs/demo.yaml [--set key=value ...] [--workers N]
     surfacesplat status --scene demo --config configs/demo.yaml [--task SurfaceSplatCycle]
     surfacesplat batch scenes.yaml --workers 2
+    surfacesplat export --scene demo --config configs/demo.yaml --out exported/ [--decimate 50000]
 """
 from __future__ import annotations
 
@@ -39,6 +40,16 @@ def _scheduler(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler-port", type=int, default=8082, help="central luigid port")
 
 
+def _mesh_formats(value: str) -> tuple[str, ...]:
+    from stages.export.mesh import MESH_FORMATS
+
+    formats = tuple(f.strip() for f in value.split(",") if f.strip())
+    unknown = sorted(set(formats) - set(MESH_FORMATS))
+    if unknown or not formats:
+        raise argparse.ArgumentTypeError(f"unknown mesh format(s) {unknown}; choose from {', '.join(MESH_FORMATS)}")
+    return formats
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="surfacesplat", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -52,6 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--task", default="SurfaceSplatCycle", help="workflow task to inspect")
     _common(status)
     status.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
+    export = sub.add_parser("export", help="run what is missing, then export mesh, splats and cameras (world frame)")
+    export.add_argument("--task", default="SurfaceSplatCycle", help="workflow whose result is exported (or NeuSG)")
+    _common(export)
+    _scheduler(export)
+    export.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
+    export.add_argument("--out", required=True, help="folder receiving the exported files")
+    export.add_argument("--decimate", type=int, default=None, metavar="N", help="decimate the mesh to about N faces")
+    export.add_argument("--mesh-formats", type=_mesh_formats, default="ply,obj,glb",
+                        help="comma-separated mesh formats (ply, obj, glb)")
+    export.add_argument("--no-colors", action="store_true", help="no per-vertex colours from the SDF colour net")
     batch = sub.add_parser("batch", help="run one workflow over the scenes of a YAML file")
     batch.add_argument("scenes_file", help="YAML list of {scene, task, config, set}")
     batch.add_argument("--workdir", default=DEFAULT_WORKDIR, help="artifact root (default ./workdir)")
@@ -69,6 +90,23 @@ def make_task(name: str, args: argparse.Namespace) -> luigi.Task:
         params["cycles"] = args.cycles
     load_config(params["config"], params["set"])  # fail early, with the config error, before Luigi starts
     return cls(**params)
+
+
+def export(task: luigi.Task, args: argparse.Namespace) -> int:
+    """Run ``task`` (what is missing), then write its result in the world frame to ``args.out``."""
+    from stages.export.run import ExportConfig, run_export
+
+    if not hasattr(task, "export_inputs"):
+        print(f"surfacesplat: error: {type(task).__name__} has no result to export; use SurfaceSplatCycle or NeuSG",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    code = run_tasks([task], args)
+    if code != 0:
+        return code
+    cfg = ExportConfig(mesh_formats=args.mesh_formats, decimate=args.decimate, colors=not args.no_colors)
+    result = run_export(task.export_inputs(), cfg, Path(args.out), device=task.device)
+    print(f"\nExported {len(result.files)} files to {Path(args.out).resolve()}")
+    return 0
 
 
 def walk(task: luigi.Task) -> Iterator[luigi.Task]:
@@ -125,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "status":
             print_status(task)
             return 0
+        if args.command == "export":
+            return export(task, args)
         code = run_tasks([task], args)
     except (ConfigError, InputError) as e:
         print(f"surfacesplat: error: {e}", file=sys.stderr)

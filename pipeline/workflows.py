@@ -20,6 +20,7 @@ from pipeline.tasks import (
     VisualHull,
 )
 from stages.common import ProgressFn
+from stages.export.run import ExportInputs, write_results
 
 # method name -> (stage producing mesh.ply or None, stage producing renders/test/ or None)
 METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg", "visual_hull")
@@ -111,6 +112,10 @@ class _Published(StageTask):
         """destination name -> file or folder inside a completed upstream/own folder."""
         return {}
 
+    def export_inputs(self) -> ExportInputs:
+        """The final mesh / Gaussians / SDF (normalised frame) that ``result/`` and ``export`` map to the world."""
+        raise NotImplementedError
+
     @property
     def result_dir(self) -> Path:
         return self.scene_root / "result"
@@ -135,6 +140,7 @@ class _Published(StageTask):
                 shutil.copytree(src, tmp / name)
             elif src.exists():
                 shutil.copy2(src, tmp / name)
+        write_results(self.export_inputs(), tmp)  # mesh.ply, gaussians.ply, transform.json in the world frame
         (tmp / "SOURCE").write_text(str(self.folder.root))
         shutil.rmtree(self.result_dir, ignore_errors=True)
         tmp.rename(self.result_dir)
@@ -193,12 +199,15 @@ class SurfaceSplatCycle(_Published):
     def published_files(self) -> dict[str, Path]:
         last = self.n_cycles
         return {
-            "mesh.ply": self.inp(f"fine_{last}") / "mesh.ply",
-            "gaussians.ply": self.inp(f"gaussians_{last}") / "gaussians.ply",
             "renders": self.inp(f"gaussians_{last}") / "renders" / "test",
             "metrics.json": self.inp(f"eval_{last}") / "metrics.json",
             "report": self.folder.root / "report",
         }
+
+    def export_inputs(self) -> ExportInputs:
+        fine = self.inp(f"fine_{self.n_cycles}")
+        return ExportInputs(scene_dir=self.scene_dir_path, mesh=fine / "mesh.ply", sdf_h5=fine / "sdf.h5",
+                            gaussians=self.inp(f"gaussians_{self.n_cycles}") / "gaussians.ply")
 
 
 class SDFOnly(StageTask):

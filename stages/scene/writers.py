@@ -152,10 +152,10 @@ def _nums(values) -> str:
     return " ".join(repr(float(x)) for x in values)
 
 
-def write_colmap(scene: Scene, folder: Path, binary: bool = False, n_points: int = 2000) -> Path:
-    """COLMAP: ``sparse/0`` (one PINHOLE camera per view; points3D sampled on the GT mesh when known, without
-    tracks), ``images/``, ``masks/<name>.png``. Text model, or binary when ``binary``."""
-    model = folder / "sparse" / "0"
+def write_colmap_model(scene: Scene, model: Path, points: Optional[np.ndarray] = None) -> Path:
+    """COLMAP text model of the world cameras in ``model``: ``cameras.txt`` (one PINHOLE camera per view),
+    ``images.txt`` (world-to-camera quaternion and translation, image ``<name>.png``, no 2D points) and
+    ``points3D.txt`` (``points`` [N, 3] in world coordinates, grey, without tracks; empty when None)."""
     model.mkdir(parents=True, exist_ok=True)
     cam_lines, img_lines = [], []
     for i, view in enumerate(_ordered(scene), start=1):
@@ -165,17 +165,25 @@ def write_colmap(scene: Scene, folder: Path, binary: bool = False, n_points: int
         qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
         t = w2c[:3, 3]
         img_lines.append(f"{i} {_nums([qw, qx, qy, qz, *t])} {i} {view.name}.png\n")
+    pts_lines = [] if points is None else [f"{j + 1} {_nums(p)} 128 128 128 0.5" for j, p in enumerate(points)]
+    (model / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
+    (model / "images.txt").write_text("\n".join(img_lines) + "\n")
+    (model / "points3D.txt").write_text("\n".join(pts_lines) + "\n")
+    return model
+
+
+def write_colmap(scene: Scene, folder: Path, binary: bool = False, n_points: int = 2000) -> Path:
+    """COLMAP: ``sparse/0`` (one PINHOLE camera per view; points3D sampled on the GT mesh when known, without
+    tracks), ``images/``, ``masks/<name>.png``. Text model, or binary when ``binary``."""
+    for view in _ordered(scene):
         _write_rgb(view, folder / "images" / f"{view.name}.png", with_alpha=False)
         _write_extras(scene, view, folder, Path(f"{view.name}.npy"), folder / "masks" / f"{view.name}.png")
-    pts_lines = []
+    pts = None
     if scene.gt_mesh is not None:
         mesh = trimesh.load(scene.gt_mesh, force="mesh", process=False)
         pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=0)
         pts = transform_points(scene.to_world, pts)
-        pts_lines = [f"{j + 1} {_nums(p)} 128 128 128 0.5" for j, p in enumerate(pts)]
-    (model / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
-    (model / "images.txt").write_text("\n".join(img_lines) + "\n")
-    (model / "points3D.txt").write_text("\n".join(pts_lines) + "\n")
+    model = write_colmap_model(scene, folder / "sparse" / "0", pts)
     if binary:
         rec = pycolmap.Reconstruction(str(model))
         for name in ("cameras.txt", "images.txt", "points3D.txt"):
