@@ -43,6 +43,29 @@ def test_one_cycle_outputs(one_cycle: Path) -> None:
     assert not list(one_cycle.glob("demo/*/*.partial"))
 
 
+def test_export_reuses_the_cycle_and_writes_world_frame_files(one_cycle: Path) -> None:
+    """``export`` runs nothing new and writes coloured meshes, splats and cameras next to result/'s world files."""
+    import numpy as np
+    import trimesh
+
+    before = stage_folders(one_cycle)
+    out = one_cycle / "exported"
+    res = cli(one_cycle, "export", "--scene", "demo", "--config", "configs/tiny.yaml", "--out", str(out),
+              "--decimate", "2000")  # fmt: skip
+    assert stage_folders(one_cycle) == before and "ran successfully" not in res.stdout + res.stderr
+    for name in ("mesh.ply", "mesh.obj", "mesh.glb", "splat.ply", "splat.splat", "transform.json",
+                 "cameras/transforms.json", "cameras/sparse/0/images.txt"):  # fmt: skip
+        assert (out / name).exists(), name
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    assert len(mesh.faces) <= 2000 and mesh.visual.vertex_colors[:, :3].std(0).min() > 1  # coloured by the SDF net
+    result = one_cycle / "demo" / "result"
+    to_world = np.array(json.loads((result / "transform.json").read_text())["to_world"])
+    (fine,) = [one_cycle / p for p in before if p.startswith("demo/FineSDF/")]
+    stage = trimesh.load(fine / "mesh.ply", process=False).vertices
+    world = trimesh.load(result / "mesh.ply", process=False).vertices
+    np.testing.assert_allclose(world, stage @ to_world[:3, :3].T + to_world[:3, 3], atol=1e-5)
+
+
 def test_identical_rerun_is_fast_and_does_nothing(one_cycle: Path) -> None:
     before = stage_folders(one_cycle)
     res = cli(one_cycle, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
