@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(status)
     status.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
     export = sub.add_parser("export", help="run what is missing, then export mesh, splats and cameras (world frame)")
-    export.add_argument("--task", default="SurfaceSplatCycle", help="workflow whose result is exported (or NeuSG)")
+    export.add_argument("--task", default="SurfaceSplatCycle", help="workflow whose result is exported")
     _common(export)
     _scheduler(export)
     export.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
@@ -97,7 +97,7 @@ def export(task: luigi.Task, args: argparse.Namespace) -> int:
     from stages.export.run import ExportConfig, run_export
 
     if not hasattr(task, "export_inputs"):
-        print(f"surfacesplat: error: {type(task).__name__} has no result to export; use SurfaceSplatCycle or NeuSG",
+        print(f"surfacesplat: error: {type(task).__name__} has no result to export; use SurfaceSplatCycle",
               file=sys.stderr)  # fmt: skip
         return 2
     code = run_tasks([task], args)

@@ -7,7 +7,6 @@ from typing import Any
 from pipeline.base import StageTask
 from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians, joint_sdf
 from stages.common import ProgressFn
-from stages.export.run import ExportInputs
 
 # Ablation rows (label, method, cycle, extra overrides): the paper's guidance ablation and SurfaceSplat + NeuSG.
 NEUSG_ROWS: list[tuple[str, str, int, str]] = [
@@ -35,9 +34,3 @@ class NeuSG(SceneStage):
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         return joint_sdf(self, self.inp("init"), self.inp("gaussians"), out_dir, progress, extra=[])
-
-    def export_inputs(self) -> ExportInputs:
-        """The jointly optimised mesh, SDF and Gaussians (for ``surfacesplat export --task NeuSG``)."""
-        root = self.folder.root
-        return ExportInputs(scene_dir=self.scene_dir, mesh=root / "mesh.ply", sdf_h5=root / "sdf.h5",
-                            gaussians=root / "gaussians.ply")

@@ -5,7 +5,7 @@ import csv
 import json
 import shutil
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import luigi
 
@@ -20,7 +20,9 @@ from pipeline.tasks import (
     VisualHull,
 )
 from stages.common import ProgressFn
-from stages.export.run import ExportInputs, write_results
+
+if TYPE_CHECKING:
+    from stages.export.run import ExportInputs
 
 # method name -> (stage producing mesh.ply or None, stage producing renders/test/ or None)
 METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg", "visual_hull")
@@ -112,7 +114,7 @@ class _Published(StageTask):
         """destination name -> file or folder inside a completed upstream/own folder."""
         return {}
 
-    def export_inputs(self) -> ExportInputs:
+    def export_inputs(self) -> "ExportInputs":
         """The final mesh / Gaussians / SDF (normalised frame) that ``result/`` and ``export`` map to the world."""
         raise NotImplementedError
 
@@ -132,6 +134,8 @@ class _Published(StageTask):
         self.publish()
 
     def publish(self) -> None:
+        from stages.export.run import write_results
+
         tmp = self.result_dir.with_name("result.partial")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
@@ -204,7 +208,9 @@ class SurfaceSplatCycle(_Published):
             "report": self.folder.root / "report",
         }
 
-    def export_inputs(self) -> ExportInputs:
+    def export_inputs(self) -> "ExportInputs":
+        from stages.export.run import ExportInputs
+
         fine = self.inp(f"fine_{self.n_cycles}")
         return ExportInputs(scene_dir=self.scene_dir_path, mesh=fine / "mesh.ply", sdf_h5=fine / "sdf.h5",
                             gaussians=self.inp(f"gaussians_{self.n_cycles}") / "gaussians.ply")

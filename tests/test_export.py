@@ -95,8 +95,9 @@ def test_world_gaussians_render_like_the_normalised_ones(scale):
         c2w = look_at(np.array(eye))
         a, b = render(model, K, c2w, 32), render(world, K, c2w_to_world(c2w, T), 32)
         assert a["alpha"].max() > 0.5  # the Gaussians are in view
-        torch.testing.assert_close(b["rgb"], a["rgb"], rtol=0, atol=2e-4)  # float32 world means, 150 radii off the origin
-        torch.testing.assert_close(b["alpha"], a["alpha"], rtol=0, atol=2e-4)  # float32 world means, 150 radii off the origin
+        # float32 world means, 150 radii off the origin: rounded to ~1e-7 of 150 radii
+        torch.testing.assert_close(b["rgb"], a["rgb"], rtol=0, atol=2e-4)
+        torch.testing.assert_close(b["alpha"], a["alpha"], rtol=0, atol=2e-4)
         torch.testing.assert_close(b["depth"], a["depth"] * abs(scale), rtol=1e-4, atol=1e-4 * abs(scale))
 
 
@@ -231,7 +232,9 @@ def test_export_cameras_read_back_with_pycolmap_and_the_nerfstudio_loader(export
     assert transform["scale"] == pytest.approx(4.0)
     for cam in transform["cameras"]:
         np.testing.assert_allclose(cam["c2w"], world[cam["name"]][1], atol=1e-9)
-    assert {"mesh.ply", "mesh.obj", "mesh.glb", "splat.ply", "splat.splat", "transform.json"} <= set(exported["result"].files)
+    expected = {"mesh.ply", "mesh.obj", "mesh.glb", "splat.ply", "splat.splat", "transform.json",
+                "cameras/images/000.png"}
+    assert expected <= set(exported["result"].files)
 
 
 def test_write_results_is_in_the_world_frame(exported):
