@@ -136,6 +136,17 @@ def test_sparse_adam_equals_adam_on_touched_rows():
     assert changed.tolist() == [3, 7]
 
 
+def test_shared_second_moment_keeps_the_shape_of_the_gradient():
+    """Per entry, Adam's first step is lr * sign(g) (a smooth gradient gives a flat step); shared, it is lr * g / RMS."""
+    g = torch.linspace(0.1, 1.0, 20)[:, None]  # [20, 1] a smooth ramp
+    rows = torch.arange(20)
+    per_entry, shared = torch.zeros(20, 1), torch.zeros(20, 1)
+    SparseAdam(per_entry, lr=0.01).step(rows, g)
+    SparseAdam(shared, lr=0.01, second_moment="shared").step(rows, g)
+    assert torch.allclose(per_entry, torch.full_like(per_entry, -0.01))
+    assert torch.allclose(shared, -0.01 * g / g.pow(2).mean().sqrt(), atol=1e-6)
+
+
 def test_resample_is_exact_for_linear_fields():
     src = G.GridGeometry.from_bbox(np.array([[-1.0, -0.5, -0.8], [1.0, 0.7, 0.9]]), 12)
     dst = G.GridGeometry.from_bbox(np.array([[-0.9, -0.4, -0.7], [0.9, 0.6, 0.8]]), 20)

@@ -140,7 +140,7 @@ class Trainer:
             self.raw_sdf = (self.model.sdf if raw_sdf is None else raw_sdf).clone()
             self._render_raw()
         table = self.model.sdf if self.raw_sdf is None else self.raw_sdf
-        self.sdf_opt = SparseAdam(table, self.cfg.lr_sdf)
+        self.sdf_opt = SparseAdam(table, self.cfg.lr_sdf, second_moment=self.cfg.sdf_second_moment)
         self.feat_opt = SparseAdam(self.model.features, self.cfg.lr_feature)
         self.gather = SparseGather(self.model)
         self.occupancy: Optional[torch.Tensor] = None
