@@ -152,6 +152,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   geo_rgb_weight: 1.0    # weight of the RGB loss on the first colour net's output (the second gets 1)
   extra_weight: 1.0      # loss weight of the rays of the extra (3DGS-rendered) views
   carry_over: true       # start from the previous stage's feature grid and colour nets (where shapes match)
+  continue_fine: true    # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
   init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
   points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)

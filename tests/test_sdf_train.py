@@ -15,7 +15,7 @@ from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, run_coarse_sdf, run_extract_mesh
 from stages.sdf import render_sdf, run_fine_sdf
 from stages.sdf.bbox import visual_hull
-from stages.sdf.fine import initial_model as fine_initial_model
+from stages.sdf.fine import continued_config, initial_model as fine_initial_model
 from stages.sdf import grid as G
 from stages.sdf.grid import GridGeometry, sphere_sdf
 from stages.sdf.io import SDFVolume, read_sdf_h5, write_sdf_h5
@@ -199,6 +199,24 @@ def test_fine_stage_starts_from_the_coarse_colours(scene_dir, tmp_path):
     assert hit.sum() > 50 and np.abs(a["rgb"] - b["rgb"])[hit].mean() < 0.02  # the zero-init geometry net adds 0
     fresh = fine_initial_model(out / "sdf.h5", dataclasses.replace(fcfg, carry_over=False), torch.device("cpu"))
     assert not fresh.features.any()
+
+
+def test_second_cycle_continues_from_the_first_cycles_grid_and_sharpness(scene_dir, tmp_path):
+    coarse, fine = tmp_path / "coarse", tmp_path / "fine"
+    coarse.mkdir(), fine.mkdir()
+    run_coarse_sdf(scene_dir, coarse_cfg(iterations=10, render_test=False, resolution=16, hull_resolution=16), coarse)
+    fcfg = FineSDFConfig(**SMALL, iterations=10, resolution_start=16, resolution=20, upsample_at=(5,),
+                         inv_s_start=200.0, inv_s_end=300.0, render_test=False)
+    run_fine_sdf(scene_dir, coarse / "sdf.h5", fcfg, MeshConfig(resolution=24), fine)
+    first = read_sdf_h5(fine / "sdf.h5")
+    assert continued_config(fcfg, read_sdf_h5(coarse / "sdf.h5")) == fcfg  # cycle 1 starts from the coarse SDF as set
+    again = continued_config(fcfg, first)
+    assert (again.resolution_start, again.upsample_at) == (20, ())
+    assert again.inv_s_start == again.inv_s_end == pytest.approx(first.inv_s)  # s went 200 -> 300 in cycle 1
+    model = fine_initial_model(fine / "sdf.h5", again, torch.device("cpu"))
+    assert model.geom.shape == first.geom.shape and torch.allclose(model.sdf.view(-1), torch.from_numpy(first.sdf).view(-1))
+    restart = dataclasses.replace(fcfg, continue_fine=False)
+    assert continued_config(restart, first) == restart
 
 
 def test_scene_without_training_views_raises(tmp_path):

@@ -26,8 +26,9 @@ from stages.neusg.config import PAPER_SDF_ITERATIONS, NeuSGConfig
 from stages.neusg.guidance import Guidance
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.config import FineSDFConfig, MeshConfig
-from stages.sdf.fine import initial_model, load_extra_views, resolution_schedule
+from stages.sdf.fine import continued_config, initial_model, load_extra_views, resolution_schedule
 from stages.sdf.grid import GridGeometry
+from stages.sdf.io import read_sdf_h5
 from stages.sdf.mesh import run_extract_mesh
 from stages.sdf.rays import PixelPool
 from stages.sdf.train import Trainer
@@ -249,7 +250,7 @@ def run_joint_sdf(
     """
     device = device or torch.device("cpu")
     out_dir = Path(out_dir)
-    sdf_cfg = replace(sdf_cfg, eikonal_weight=cfg.eikonal_weight)
+    sdf_cfg = continued_config(replace(sdf_cfg, eikonal_weight=cfg.eikonal_weight), read_sdf_h5(init_sdf))
     scene = load_train_scene(scene_dir)
     extra = load_extra_views(extra_scene_dirs)
     views = scene.train_views + extra

@@ -86,6 +86,7 @@ class FineSDFConfig(SDFTrainConfig):
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views
     carry_over: bool = True  # start from the previous stage's feature grid and colour nets (where shapes match)
+    continue_fine: bool = True  # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
 
 
 @dataclass

@@ -2,7 +2,7 @@
 colour network, trained on the training views plus the extra (3DGS-rendered) views of the cycle."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -16,7 +16,7 @@ from stages.sdf.coarse import load_train_scene
 from stages.sdf.color import ColorModel
 from stages.sdf.config import FineSDFConfig, MeshConfig
 from stages.sdf.grid import GridGeometry, resample
-from stages.sdf.io import read_sdf_h5
+from stages.sdf.io import SDFVolume, read_sdf_h5
 from stages.sdf.mesh import MeshResult, run_extract_mesh
 from stages.sdf.model import SDFModel
 from stages.sdf.rays import PixelPool
@@ -60,6 +60,20 @@ def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:
     return {it: int(round(cfg.resolution_start * ratio ** ((i + 1) / len(steps)))) for i, it in enumerate(steps)}
 
 
+def continued_config(cfg: FineSDFConfig, init: SDFVolume) -> FineSDFConfig:
+    """The settings of a fine SDF that starts from a fine (or joint NeuSG) SDF, cycle k >= 2, with ``cfg.continue_fine``.
+
+    It continues at the previous grid's resolution (no resampling down to ``resolution_start``, no upsampling) and
+    sharpness (s from max(inv_s_start, the previous final s) to max(inv_s_end, that)), so that cycle k builds on what
+    cycle k-1 learned instead of blurring it; everything else is unchanged.
+    """
+    if not cfg.continue_fine or init.stage not in ("fine", "neusg"):
+        return cfg
+    inv_s = max(cfg.inv_s_start, init.inv_s)
+    return replace(cfg, resolution_start=cfg.resolution, upsample_at=(), inv_s_start=inv_s,
+                   inv_s_end=max(cfg.inv_s_end, inv_s))  # fmt: skip
+
+
 def carry_over_color(color: ColorModel, color_pt: Path) -> int:
     """Copy the weights of a previous stage's ``color.pt`` into ``color`` where names and shapes match.
 
@@ -84,8 +98,15 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     vol = read_sdf_h5(init_sdf)
     start = cfg.resolution_start if cfg.upsample_at else cfg.resolution
     geom = GridGeometry.from_bbox(vol.geom.bbox, start)
-    sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).reshape(-1, 1)
-    hull = resample(torch.from_numpy(vol.hull.astype(np.float32)).to(device), vol.geom, geom).reshape(-1) > 0
+    if geom.shape == vol.geom.shape:  # the same grid (a continued fine SDF): taken as it is, not resampled
+        geom = vol.geom
+
+    def move(grid: np.ndarray) -> torch.Tensor:  # [X, Y, Z(, D)] on vol.geom -> [V, D] on geom
+        t = torch.from_numpy(grid).to(device)
+        return (t if geom is vol.geom else resample(t, vol.geom, geom)).reshape(geom.n_points, -1)
+
+    sdf = move(vol.sdf)
+    hull = move(vol.hull.astype(np.float32))[:, 0] > 0
     torch.manual_seed(cfg.seed)
     color = ColorModel(
         "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs,
@@ -95,7 +116,7 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     if cfg.carry_over:
         same = vol.features is not None and vol.features.shape[-1] == cfg.feature_channels
         if same:
-            features = resample(torch.from_numpy(vol.features).to(device), vol.geom, geom).reshape(geom.n_points, -1)
+            features = move(vol.features)
         n = carry_over_color(color, Path(init_sdf).with_name("color.pt"))
         logger.info("fine SDF: features %s, %d colour-net tensors carried over", "resampled" if same else "fresh", n)
     return SDFModel(
@@ -138,6 +159,7 @@ def run_fine_sdf(
     extra = load_extra_views(extra_scene_dirs)
     views = scene.train_views + extra
     weights = [1.0] * len(scene.train_views) + [cfg.extra_weight] * len(extra)
+    cfg = continued_config(cfg, read_sdf_h5(init_sdf))
     model = initial_model(init_sdf, cfg, device)
     pool = PixelPool(views, weights, device)
     trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=cfg.geo_rgb_weight)
