@@ -75,6 +75,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   rgb_loss: mse          # photometric loss: mse | l1
   tv_sdf_weight: 0.1     # weight of the total-variation gradient on the SDF grid (added to touched voxels)
   tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+  tv_region: touched     # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
   eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
@@ -125,6 +126,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   rgb_loss: mse          # photometric loss: mse | l1
   tv_sdf_weight: 0.05    # weight of the total-variation gradient on the SDF grid
   tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient
+  tv_region: touched     # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
   eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)

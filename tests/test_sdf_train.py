@@ -106,6 +106,28 @@ def test_sdf_far_outside_the_hull_never_moves(scene_dir):
     assert not torch.equal(model.sdf[model.hull], before[model.hull])
 
 
+@pytest.mark.parametrize("region", ["touched", "band"])
+def test_tv_region_band_regularises_points_no_ray_reads(scene_dir, region):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(scene_dir)
+    cfg = coarse_cfg(render_test=False, tv_region=region, grad_smooth_sigma=0.0, tv_sdf_weight=1.0)
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    trainer = Trainer(model, PixelPool(scene.train_views, [1.0] * 6, model.device), cfg, scene.background_rgb)
+    before = model.sdf.clone()
+    trainer.step(0)
+    moved = (model.sdf != before)[:, 0]
+    read = torch.zeros_like(moved)
+    read[trainer.gather.sdf_rows] = True  # every row a sample of this step read
+    band = trainer._band_rows()
+    assert len(band) and moved[read].any()
+    assert moved[~read].any() == (region == "band")  # only "band" reaches points no ray read this step
+    if region == "band":
+        assert moved[band].float().mean() > 0.9
+
+
 def test_smooth_render_renders_the_blur_of_the_raw_grid(scene_dir):
     from stages.sdf.coarse import initial_model
     from stages.sdf.rays import PixelPool

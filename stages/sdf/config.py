@@ -7,6 +7,7 @@ from typing import Literal
 from stages.sdf.optim import SecondMoment
 
 RgbLoss = Literal["mse", "l1"]
+TVRegion = Literal["touched", "band"]
 GradientMode = Literal["central", "trilinear"]
 AnchorPoints = Literal["sparse", "stereo"]
 SDFInit = Literal["auto", "sphere", "visual_hull"]
@@ -31,6 +32,7 @@ class SDFTrainConfig:
     rgb_loss: RgbLoss = "mse"  # photometric loss: mse | l1
     tv_sdf_weight: float = 0.1  # weight of the total-variation gradient on the SDF grid (added to touched voxels)
     tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+    tv_region: TVRegion = "touched"  # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
     tv_feature_weight: float = 0.0  # weight of the total-variation gradient on the feature grid
     eikonal_weight: float = 0.1  # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
     mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)

@@ -144,6 +144,16 @@ class Trainer:
         self.feat_opt = SparseAdam(self.model.features, self.cfg.lr_feature)
         self.gather = SparseGather(self.model)
         self.occupancy: Optional[torch.Tensor] = None
+        self.band: Optional[torch.Tensor] = None  # [B] near-surface rows (tv_region "band"), refreshed with occupancy
+
+    def _band_rows(self) -> torch.Tensor:
+        """[B] the movable near-surface grid points (the occupancy band), at least MARGIN from the border."""
+        if self.band is None:
+            m = G.MARGIN
+            inner = torch.zeros(self.model.geom.shape, dtype=torch.bool, device=self.model.device)
+            inner[m:-m, m:-m, m:-m] = True
+            self.band = (self.occupancy & self.movable & inner.view(-1)).nonzero().squeeze(1)
+        return self.band
 
     def _render_raw(self) -> None:
         """The rendered SDF = blur of the raw grid where samples read it (elsewhere the frozen raw values)."""
@@ -179,6 +189,7 @@ class Trainer:
         model.inv_s = self.inv_s(it)
         if self.occupancy is None or it % cfg.occupancy_every == 0:
             self.occupancy = model.occupancy(cfg.band_factor)
+            self.band = None
         batch = self.pool.batch(cfg.batch_rays, cfg.fg_ratio, self.generator)
         settings = RenderSettings(
             cfg.step_ratio * model.geom.voxel_size, self.background, cfg.weight_threshold, True, cfg.gradient
@@ -215,14 +226,22 @@ class Trainer:
             gather = self.gather
             sdf_grad, feat_grad = gather.sdf_leaf.grad, gather.feat_leaf.grad
             # regularise the cell corners read by the batch (a subset of the sorted stencil rows)
+            sdf_rows = gather.sdf_rows
             if cfg.tv_sdf_weight or cfg.tv_grad_weight:
                 rows = gather.feat_rows
-                tv_g, tv = G.tv_gradient(model.sdf, model.geom, rows, cfg.tv_sdf_weight, cfg.tv_grad_weight)
-                sdf_grad.index_add_(0, gather.sdf_position(rows), tv_g)
+                if cfg.tv_region == "touched":
+                    tv_g, tv = G.tv_gradient(model.sdf, model.geom, rows, cfg.tv_sdf_weight, cfg.tv_grad_weight)
+                    sdf_grad.index_add_(0, gather.sdf_position(rows), tv_g)
+                else:  # every near-surface point, each with the weight it has in "touched" mode
+                    band = self._band_rows()
+                    scale = len(band) / max(len(rows), 1)
+                    tv_g, tv = G.tv_gradient(model.sdf, model.geom, band, cfg.tv_sdf_weight * scale,
+                                             cfg.tv_grad_weight * scale)  # fmt: skip
+                    sdf_rows, inverse = torch.cat([sdf_rows, band]).unique(return_inverse=True)
+                    sdf_grad = sdf_grad.new_zeros(len(sdf_rows), 1).index_add_(0, inverse, torch.cat([sdf_grad, tv_g]))
             if cfg.tv_feature_weight:
                 feat_grad += G.tv_gradient(model.features, model.geom, gather.feat_rows, cfg.tv_feature_weight, 0)[0]
             lr = self.lr_factor(it)
-            sdf_rows = gather.sdf_rows
             if self.sdf_gradient is not None:
                 sdf_rows, sdf_grad = self.sdf_gradient(model, it, sdf_rows, sdf_grad)
             if self.smooth_kernel is not None:
