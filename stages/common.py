@@ -1,16 +1,22 @@
-"""Small utilities shared by every stage: progress reporting, devices, input errors."""
+"""Small utilities shared by every stage: progress reporting, devices, input errors, file hashes, checkpoints."""
 from __future__ import annotations
 
+import hashlib
 import sys
 from dataclasses import asdict, fields, is_dataclass
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, TypeVar
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, Sequence, TypeVar
 
 if TYPE_CHECKING:
     import torch
 
 from tqdm.auto import tqdm
 
+from stages import logger
+
 T = TypeVar("T")
+
+CHUNK = 1 << 20  # bytes read at a time when hashing a file
 
 # A stage reports progress as (fraction done in [0, 1], short status message).
 ProgressFn = Callable[[float, str], None]
@@ -94,3 +100,34 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     """Plain-JSON dict of a dataclass config (tuples become lists)."""
     assert is_dataclass(cfg)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}
+
+
+def sha256_file(path: Path) -> str:
+    """Hex SHA-256 of every byte of a file, read in chunks of ``CHUNK`` bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_checkpoint(path: Path, map_location: Any, companions: Sequence[Path] = ()) -> Optional[dict[str, Any]]:
+    """The checkpoint at ``path`` (tensors, dicts, lists and numbers only), or None when there is none.
+
+    A checkpoint that cannot be read (zero bytes, random bytes, truncated) is named in a warning and deleted together
+    with ``companions`` (checkpoints that only make sense with it), so that the stage restarts from scratch instead
+    of failing on every rerun.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # any failure to read it: the file is corrupt
+        logger.warning("%s: corrupt checkpoint (%s: %s); deleted, the stage restarts from scratch", path,
+                       type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+        for p in (path, *companions):
+            Path(p).unlink(missing_ok=True)
+        return None

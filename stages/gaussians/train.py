@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress, track
+from stages.common import InputError, ProgressFn, no_progress, read_checkpoint, track
 from stages.gaussians.config import GaussiansConfig
 from stages.gaussians.densify import Densifier
 from stages.gaussians.model import GaussianModel
@@ -284,9 +284,14 @@ class GaussianTrainer:
         torch.save(self.state_dict(), tmp)
         tmp.replace(path)
 
-    def load_checkpoint(self, path: Path) -> None:
-        """Resume from a checkpoint written by :meth:`save_checkpoint`."""
-        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    def load_checkpoint(self, path: Path) -> bool:
+        """Resume from a checkpoint written by :meth:`save_checkpoint` if present and readable (a corrupt one is
+        deleted); returns whether it did."""
+        state = read_checkpoint(path, "cpu")
+        if state is None:
+            return False
+        self.load_state_dict(state)
+        return True
 
 
 def write_log(path: Path, rows: list[dict[str, float]]) -> None:
@@ -323,8 +328,7 @@ def run_train_gaussians(
     model = GaussianModel.from_points(xyz, rgb, cfg.sh_degree, cfg.init_opacity)
     trainer = GaussianTrainer(model, train_views, scene.background_rgb, cfg, device, regularizer)
     ckpt = out_dir / "checkpoint.pt"
-    if ckpt.exists():
-        trainer.load_checkpoint(ckpt)
+    if trainer.load_checkpoint(ckpt):
         logger.info("TrainGaussians: resumed from %s at step %d", ckpt, trainer.step_count)
 
     last: dict[str, float] = {}

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from stages import logger
-from stages.common import ProgressFn, no_progress, track
+from stages.common import ProgressFn, no_progress, read_checkpoint, track
 from stages.gaussians.config import GaussiansConfig
 from stages.gaussians.ply import read_ply, write_ply
 from stages.gaussians.train import GaussianTrainer
@@ -30,6 +30,7 @@ from stages.sdf.fine import initial_model, load_extra_views, resolution_schedule
 from stages.sdf.grid import GridGeometry
 from stages.sdf.mesh import run_extract_mesh
 from stages.sdf.rays import PixelPool
+from stages.sdf.train import CHECKPOINT as SDF_CHECKPOINT
 from stages.sdf.train import Trainer
 
 CHECKPOINT = "neusg_checkpoint.pt"  # Gaussian state, phases done and log rows (the SDF trainer keeps its own)
@@ -127,11 +128,18 @@ class JointRun:
         tmp.replace(self.out_dir / CHECKPOINT)
 
     def resume(self) -> None:
-        """Load ``neusg_checkpoint.pt`` if present (the SDF trainer resumes from ``checkpoint.pt`` itself)."""
-        path = self.out_dir / CHECKPOINT
-        if not path.exists():
+        """Resume the SDF side from ``checkpoint.pt`` and the Gaussian side from ``neusg_checkpoint.pt`` if present.
+
+        The two belong together: when either is corrupt both are deleted and the run starts from scratch.
+        """
+        sdf_path, path = self.out_dir / SDF_CHECKPOINT, self.out_dir / CHECKPOINT
+        sdf = read_checkpoint(sdf_path, self.trainer.model.device, companions=[path])
+        state = read_checkpoint(path, self.gs.device, companions=[sdf_path])
+        if sdf is not None and sdf_path.exists():  # still there: the Gaussian side's checkpoint was not corrupt
+            self.trainer.load_state_dict(sdf)
+            logger.info("resumed %s at iteration %d", sdf_path, self.trainer.iteration)
+        if state is None:
             return
-        state = torch.load(path, map_location=self.gs.device, weights_only=True)
         self.gs.load_state_dict(state["gaussians"])
         self.phases_done = list(state["phases_done"])
         self.rows = list(state["rows"])

@@ -291,11 +291,12 @@ class Trainer:
         os.replace(tmp, out_dir / CHECKPOINT)
 
     def resume(self, out_dir: Path) -> bool:
-        """Load ``out_dir/checkpoint.pt`` if present; returns whether it did."""
+        """Load ``out_dir/checkpoint.pt`` if present and readable (a corrupt one is deleted); returns whether it did."""
         path = out_dir / CHECKPOINT
-        if not path.exists():
+        state = read_checkpoint(path, self.model.device)
+        if state is None:
             return False
-        self.load_state_dict(torch.load(path, map_location=self.model.device, weights_only=True))
+        self.load_state_dict(state)
         logger.info("resumed %s at iteration %d", path, self.iteration)
         return True
 
@@ -305,7 +306,8 @@ class Trainer:
     ) -> None:
         """Train from the checkpoint in ``out_dir`` (if any) to ``cfg.iterations``, logging and checkpointing."""
         cfg = self.cfg
-        self.resume(out_dir)
+        if self.iteration == 0:  # not resumed by the caller already (NeuSG resumes both of its sides itself)
+            self.resume(out_dir)
         last: Optional[StepStats] = None
         window: list[StepStats] = []
         t0 = time.perf_counter() - self.elapsed
