@@ -25,9 +25,10 @@ class PrepareScene(StageTask):
         return ("scene", "demo") if self.is_builtin_scene else ("scene",)
 
     def extra_signature(self) -> dict[str, Any]:
-        from stages.scene.prepare import fingerprint_source
+        from stages.scene.fingerprint import fingerprint_source
 
-        return {"source": fingerprint_source(self._source, self.typed("scene"), self.typed("demo"))}
+        cache = Path(self.workdir) / ".cache" / "source_digests.json"  # per-file digests: a rerun hashes nothing
+        return {"source": fingerprint_source(self._source, self.typed("scene"), self.typed("demo"), cache)}
 
     @property
     def _source(self) -> str:

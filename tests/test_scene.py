@@ -14,8 +14,9 @@ import trimesh
 
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import make_demo_scene, mug_mesh
+from stages.scene.fingerprint import fingerprint_source
 from stages.scene.model import Scene
-from stages.scene.prepare import fingerprint_source, run_prepare_scene, select_views
+from stages.scene.prepare import run_prepare_scene, select_views
 from stages.scene.writers import write_scene
 
 DEMO = DemoSceneConfig(resolution=33, n_train=4, n_test=3, seed=2)

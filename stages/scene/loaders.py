@@ -23,7 +23,7 @@ from types import ModuleType
 
 from stages.common import InputError
 from stages.scene.formats import blender, colmap, dtu, ingp
-from stages.scene.source import SourceScene
+from stages.scene.source import SourceScene, inside_folder
 
 # Detection order matters: a Blender folder may also hold a transforms.json.
 FORMATS: dict[str, ModuleType] = {"dtu": dtu, "blender": blender, "ingp": ingp, "colmap": colmap}
@@ -57,4 +57,8 @@ def load_source(folder: Path, fmt: str = "auto") -> SourceScene:
     scene = FORMATS[fmt].load(folder)
     if not scene.views:
         raise InputError(folder, "the scene has no views")
+    for view in scene.views:
+        for path in (view.image, view.mask, view.normal):
+            if isinstance(path, Path):
+                inside_folder(folder, path, view.camera_file.name if view.camera_file else view.name)
     return scene

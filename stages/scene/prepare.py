@@ -7,8 +7,6 @@ first file is written.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,9 +16,10 @@ import cv2
 import numpy as np
 
 from stages import logger
-from stages.common import InputError, ProgressFn, config_to_dict, no_progress, track
+from stages.common import InputError, ProgressFn, no_progress, track
 from stages.scene.config import DemoSceneConfig, SceneConfig
-from stages.scene.demo import DEMO_VERSION, make_demo_scene
+from stages.scene.demo import make_demo_scene
+from stages.scene.fingerprint import DEMO
 from stages.scene.loaders import load_source
 from stages.scene.model import Scene, View
 from stages.scene.normalize import (
@@ -29,9 +28,6 @@ from stages.scene.normalize import (
 )
 from stages.scene.source import SourceScene, SourceView, read_mask, read_normal, read_rgba
 
-DEMO = "demo"
-CAMERA_SUFFIXES = {".npz", ".json", ".txt", ".bin"}  # hashed in full by the fingerprint (when under 64 MiB)
-SLICE = 16384  # bytes hashed at the start, middle and end of every other file
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
 
 
@@ -303,39 +299,3 @@ def run_prepare_scene(
     logger.info("prepared %s (%s): %d train / %d test views, %dx%d, %s normalisation, %.1f s", result.name,
                 result.format, result.n_train, result.n_test, result.width, result.height, method, result.seconds)
     return result
-
-
-# -- fingerprint --------------------------------------------------------------------------------------------------
-def hash_file(h: "hashlib._Hash", path: Path, size: int) -> None:
-    """Feed a file into ``h``: whole camera files, three slices of anything else."""
-    with open(path, "rb") as f:
-        if path.suffix.lower() in CAMERA_SUFFIXES and size <= 64 << 20:
-            h.update(f.read())
-            return
-        for offset in sorted({0, max(size // 2 - SLICE // 2, 0), max(size - SLICE, 0)}):
-            f.seek(offset)
-            h.update(f.read(SLICE))
-
-
-def fingerprint_source(source: str | Path, cfg: SceneConfig, demo_cfg: DemoSceneConfig) -> str:
-    """Cheap content fingerprint of a source (16 hex digits) for cache signatures.
-
-    Folders: every non-hidden file's relative name and size, camera files hashed in full, other files by three 16 KiB
-    slices, plus the chosen format. Demo: the generator settings and version.
-    """
-    h = hashlib.sha256()
-    if str(source) == DEMO:
-        h.update(json.dumps({"demo": config_to_dict(demo_cfg), "version": DEMO_VERSION}, sort_keys=True).encode())
-        return h.hexdigest()[:16]
-    folder = Path(source)
-    if not folder.is_dir():
-        raise InputError(folder, "scene folder does not exist")
-    h.update(cfg.format.encode())
-    for path in sorted(folder.rglob("*")):
-        rel = path.relative_to(folder)
-        if not path.is_file() or any(part.startswith(".") for part in rel.parts):
-            continue
-        size = path.stat().st_size
-        h.update(f"{rel.as_posix()}\0{size}\0".encode())
-        hash_file(h, path, size)
-    return h.hexdigest()[:16]

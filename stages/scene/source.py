@@ -6,9 +6,10 @@ at +0.5), where each image / mask / normal prior lives, and whatever the format 
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
 import cv2
 import numpy as np
@@ -120,6 +121,26 @@ def read_normal(path: Path) -> np.ndarray:
     if not np.isfinite(n).all():
         raise InputError(path, "normal map has non-finite values")
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)
+
+
+def inside_folder(root: Path, path: Path, listed_in: Any) -> Path:
+    """``root / path`` (``path`` relative to ``root`` or absolute), checked to be a file a scene may read: inside its
+    folder and not hidden, exactly the files the source fingerprint covers (``stages.scene.fingerprint``).
+
+    Raises:
+        InputError: ``path`` is absolute outside ``root``, climbs out with ``..`` or passes through a hidden name.
+    """
+    full = Path(root) / path
+    try:
+        rel = full.relative_to(root)
+    except ValueError:
+        rel = None
+    if rel is None or ".." in rel.parts:
+        raise InputError(os.path.normpath(full), f"outside the scene folder {root} (listed in {listed_in}); a scene "
+                                                 "reads only its own files")  # fmt: skip
+    if any(part.startswith(".") for part in rel.parts):
+        raise InputError(full, f"hidden file (listed in {listed_in}); a scene reads only its non-hidden files")
+    return full
 
 
 def find_normal(root: Path, relative: Path) -> Optional[Path]:

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from stages.common import InputError
-from stages.scene.source import GL_TO_CV
+from stages.scene.source import GL_TO_CV, inside_folder
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 
@@ -28,7 +28,7 @@ def frame_image(root: Path, frame: dict[str, Any], where: Path) -> Path:
     """Image file of a frame; NeRF files often omit the extension (``./train/r_0``)."""
     if "file_path" not in frame:
         raise InputError(where, "frame without 'file_path'")
-    path = (root / frame["file_path"]).resolve()
+    path = inside_folder(root, Path(str(frame["file_path"])), where.name)
     if path.is_file():
         return path
     for ext in IMAGE_EXTS:
