@@ -2,7 +2,7 @@
 
 ``StageTask`` computes the stage signature, finds its inputs through the upstream tasks' folders, runs the stage
 function into ``<signature>.partial/``, writes ``manifest.json`` and renames the folder into place. Its Luigi target is
-the manifest, so a stage is complete exactly when its manifest exists.
+the manifest: a stage is complete when its manifest exists and the files of its folder have the sizes it lists.
 """
 from __future__ import annotations
 
@@ -110,16 +110,28 @@ class StageTask(PipelineTask):
 
     @property
     @functools.lru_cache(maxsize=None)
+    def lineage(self) -> dict[str, str]:
+        """What the signature is made of, as three hashes over this stage and every stage it depends on.
+
+        ``code``: stage versions and code fingerprints; ``input``: the source scene's fingerprint
+        (``extra_signature``); ``config``: the rest (stage names, the config sections they read, the shape of the
+        graph). A folder of this stage with the same ``config`` lineage is its result for older code or another
+        input (``cache_state``).
+        """
+        up = sorted(self.upstream().items())
+        parts = {
+            "code": {"version": self.version, "code": code_fingerprint(type(self), StageTask),
+                     "upstream": {k: t.lineage["code"] for k, t in up}},
+            "input": {"extra": self.extra_signature(), "upstream": {k: t.lineage["input"] for k, t in up}},
+            "config": {"stage": type(self).__name__, "config": self.section_values(),
+                       "upstream": {k: t.lineage["config"] for k, t in up}},
+        }  # fmt: skip
+        return {name: artifacts.signature(part) for name, part in parts.items()}
+
+    @property
+    @functools.lru_cache(maxsize=None)
     def signature(self) -> str:
-        payload = {
-            "stage": type(self).__name__,
-            "version": self.version,
-            "code": code_fingerprint(type(self), StageTask),
-            "config": self.section_values(),
-            "upstream": {k: t.signature for k, t in sorted(self.upstream().items())},
-            "extra": self.extra_signature(),
-        }
-        return artifacts.signature(payload)
+        return artifacts.signature(self.lineage)
 
     @property
     def folder(self) -> artifacts.StageFolder:
@@ -127,6 +139,31 @@ class StageTask(PipelineTask):
 
     def output(self) -> luigi.LocalTarget:
         return luigi.LocalTarget(str(self.folder.manifest))
+
+    def complete(self) -> bool:
+        """The manifest exists and the folder's files have the sizes it lists; a folder that fails this check is
+        named in a warning and recomputed (``run`` moves it aside)."""
+        folder = self.folder
+        if not folder.manifest.exists():
+            return False
+        problems = folder.problems()
+        if problems:
+            _warn_invalid(str(folder.root), "; ".join(problems[:3]))
+        return not problems
+
+    def cache_state(self) -> str:
+        """``done``; ``invalid`` (fails its size check); ``partial`` (an interrupted run, resumed by the next);
+        ``stale (code)`` / ``stale (input)`` (only results of older code / another input exist); ``missing``."""
+        folder = self.folder
+        if folder.manifest.exists():
+            return "invalid" if folder.problems() else "done"
+        if folder.partial.exists():
+            return "partial"
+        mine = self.lineage
+        same = [other for other in artifacts.sibling_lineages(folder) if other.get("config") == mine["config"]]
+        if any(other.get("input") == mine["input"] for other in same):
+            return "stale (code)"
+        return "stale (input)" if same else "missing"
 
     def typed(self, name: str) -> Any:
         """The typed dataclass of config section ``name``."""
@@ -142,8 +179,11 @@ class StageTask(PipelineTask):
     def run(self) -> None:
         folder = self.folder
         with folder.locked():
-            if folder.is_complete():  # another worker finished it while we waited for the lock
-                return
+            if folder.manifest.exists():
+                problems = folder.problems()
+                if not problems:  # another worker finished it while we waited for the lock
+                    return
+                folder.set_aside(problems)
             if self.cluster_backend == "slurm":
                 from pipeline.cluster import run_on_cluster
 
@@ -173,6 +213,7 @@ class StageTask(PipelineTask):
             "stage": type(self).__name__,
             "signature": self.signature,
             "version": self.version,
+            "lineage": self.lineage,
             "scene": self.scene,
             "config": self.section_values(),
             "upstream": {k: {"stage": type(t).__name__, "signature": t.signature} for k, t in self.upstream().items()},
@@ -205,6 +246,12 @@ class StageTask(PipelineTask):
     def figures(self) -> dict[str, Any]:
         """Key figures of a completed stage (from its manifest)."""
         return artifacts.read_manifest(self.folder.root).get("figures", {})
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_invalid(folder: str, problems: str) -> None:
+    """Warn once per process about a folder that fails its size check."""
+    logger.warning("%s: fails its size check (%s); it will be recomputed", folder, problems)
 
 
 def _figures(result: Any) -> dict[str, Any]:

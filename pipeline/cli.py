@@ -1,8 +1,12 @@
-"""``surfacesplat`` command line: run a workflow, show the cache status of every stage, run a batch of scenes.
+"""``surfacesplat`` command line: run a workflow, show the cache state of every stage, verify the artifacts' hashes,
+run a batch of scenes.
 
     surfacesplat run SurfaceSplatCycle --scene demo --config configs/demo.yaml [--set key=value ...] [--workers N]
     surfacesplat status --scene demo --config configs/demo.yaml [--task SurfaceSplatCycle]
+    surfacesplat verify --scene demo --config configs/demo.yaml [--task SurfaceSplatCycle]
     surfacesplat batch scenes.yaml --workers 2
+
+Exit codes: 0 success, 1 a stage failed (``verify``: an artifact failed its check), 2 bad input or configuration.
 """
 from __future__ import annotations
 
@@ -48,10 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     _common(run)
     _scheduler(run)
     run.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
-    status = sub.add_parser("status", help="list every stage of a workflow with its signature and cache state")
-    status.add_argument("--task", default="SurfaceSplatCycle", help="workflow task to inspect")
-    _common(status)
-    status.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
+    for name, text in (("status", "list every stage of a workflow with its signature and cache state"),
+                       ("verify", "check the SHA-256 of every file of every computed stage of a workflow")):
+        inspect = sub.add_parser(name, help=text)
+        inspect.add_argument("--task", default="SurfaceSplatCycle", help="workflow task to inspect")
+        _common(inspect)
+        inspect.add_argument("--cycles", type=int, default=None, help="SurfaceSplatCycle: number of cycles")
     batch = sub.add_parser("batch", help="run one workflow over the scenes of a YAML file")
     batch.add_argument("scenes_file", help="YAML list of {scene, task, config, set}")
     batch.add_argument("--workdir", default=DEFAULT_WORKDIR, help="artifact root (default ./workdir)")
@@ -86,18 +92,39 @@ def walk(task: luigi.Task) -> Iterator[luigi.Task]:
     yield from visit(task)
 
 
-def print_status(task: luigi.Task) -> None:
-    rows = []
+def stage_rows(task: luigi.Task) -> list[tuple[str, StageTask]]:
+    """(label, task) of every distinct stage folder of the workflow, dependencies first."""
+    rows: dict[str, tuple[str, StageTask]] = {}
     for t in walk(task):
-        if not isinstance(t, StageTask):
+        if isinstance(t, StageTask):
+            label = type(t).__name__ + (f"[cycle {t.cycle}]" if hasattr(t, "cycle") else "")
+            rows.setdefault(str(t.folder.root), (label, t))
+    return list(rows.values())
+
+
+def print_status(task: luigi.Task) -> None:
+    rows = [(label, t.signature, t.cache_state(), str(t.folder.root)) for label, t in stage_rows(task)]
+    width = max(len(r[0]) for r in rows)
+    for label, sig, state, path in rows:
+        print(f"{label:<{width}}  {sig}  {state:<14} {path}")
+
+
+def verify(task: luigi.Task) -> int:
+    """Print ok / FAILED (with each problem) / missing per stage; 1 when any computed stage fails, else 0."""
+    rows = stage_rows(task)
+    width = max(len(label) for label, _ in rows)
+    failed = 0
+    for label, t in rows:
+        if not t.folder.manifest.exists():
+            print(f"{label:<{width}}  missing  {t.folder.root}")
             continue
-        state = "cached" if t.folder.is_complete() else ("partial" if t.folder.partial.exists() else "missing")
-        label = type(t).__name__ + (f"[cycle {t.cycle}]" if hasattr(t, "cycle") else "")
-        rows.append((label, t.signature, state, str(t.folder.root)))
-    unique = list(dict.fromkeys(rows))
-    width = max(len(r[0]) for r in unique)
-    for label, sig, state, path in unique:
-        print(f"{label:<{width}}  {sig}  {state:<8} {path}")
+        problems = t.folder.problems(hashes=True)
+        failed += bool(problems)
+        print(f"{label:<{width}}  {'FAILED' if problems else 'ok':<7}  {t.folder.root}")
+        for problem in problems:
+            print(f"{'':<{width}}    {problem}")
+    print(f"{len(rows)} stages, {failed} failed")
+    return 1 if failed else 0
 
 
 def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
@@ -121,10 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "batch":
             task = pipeline.Batch(scenes_file=args.scenes_file, workdir=args.workdir)
             return run_tasks([task], args)
-        task = make_task(args.task if args.command == "run" else args.task, args)
+        task = make_task(args.task, args)
         if args.command == "status":
             print_status(task)
             return 0
+        if args.command == "verify":
+            return verify(task)
         code = run_tasks([task], args)
     except (ConfigError, InputError) as e:
         print(f"surfacesplat: error: {e}", file=sys.stderr)
