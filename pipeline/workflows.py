@@ -9,6 +9,7 @@ from typing import Any, Optional
 
 import luigi
 
+from pipeline import artifacts
 from pipeline.base import StageTask
 from pipeline.tasks import (
     CoarseSDF,
@@ -118,8 +119,10 @@ class _Published(StageTask):
     def complete(self) -> bool:
         if not super().complete():
             return False
-        stamp = self.result_dir / "SOURCE"
-        return stamp.exists() and stamp.read_text().strip() == str(self.folder.root)
+        try:  # result/ may be being replaced by a concurrent run (under its lock)
+            return (self.result_dir / "SOURCE").read_text().strip() == str(self.folder.root)
+        except FileNotFoundError:
+            return False
 
     def run(self) -> None:
         if not self.folder.is_complete():
@@ -127,17 +130,25 @@ class _Published(StageTask):
         self.publish()
 
     def publish(self) -> None:
-        tmp = self.result_dir.with_name("result.partial")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        for name, src in self.published_files().items():
-            if src.is_dir():
-                shutil.copytree(src, tmp / name)
-            elif src.exists():
-                shutil.copy2(src, tmp / name)
-        (tmp / "SOURCE").write_text(str(self.folder.root))
-        shutil.rmtree(self.result_dir, ignore_errors=True)
-        tmp.rename(self.result_dir)
+        """Copy ``published_files()`` to ``result/``: refused when a source is missing; built in ``result.partial/``
+        and renamed into place under the scene's result lock, so concurrent runs never mix or see a partial result."""
+        files = self.published_files()
+        missing = [str(src) for src in files.values() if not src.exists()]
+        if missing:
+            raise RuntimeError(f"{type(self).__name__}: not publishing {self.result_dir}, missing {', '.join(missing)}")
+        with artifacts.file_lock(self.scene_root / ".locks" / "result"):
+            if self.complete():  # an identical run published this folder while we waited
+                return
+            tmp = self.result_dir.with_name("result.partial")  # a killed run's leftover: ours while we hold the lock
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            for name, src in files.items():
+                if src.is_dir():
+                    shutil.copytree(src, tmp / name)
+                else:
+                    shutil.copy2(src, tmp / name)
+            (tmp / "SOURCE").write_text(str(self.folder.root))
+            artifacts.replace_folder(tmp, self.result_dir)
 
 
 class SurfaceSplatCycle(_Published):

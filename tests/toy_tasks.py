@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import StageTask
+from pipeline.workflows import _Published
 from stages.common import InputError, ProgressFn
 
 
@@ -62,3 +63,18 @@ class ToyEval(StageTask):
         _record(self)
         (out_dir / "metrics.txt").write_text((self.inp("mesh") / "mesh.txt").read_text() + "|eval")
         return {}
+
+
+class ToyResult(_Published):
+    """Publishes ToyEval's metrics and its own summary to ``result/`` (the workflows' publish step)."""
+
+    def upstream(self) -> dict[str, StageTask]:
+        return {"eval": self.clone(ToyEval)}
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        _record(self)
+        (out_dir / "summary.txt").write_text("summary of " + (self.inp("eval") / "metrics.txt").read_text())
+        return {}
+
+    def published_files(self) -> dict[str, Path]:
+        return {"metrics.txt": self.inp("eval") / "metrics.txt", "summary.txt": self.folder.root / "summary.txt"}
