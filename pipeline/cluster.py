@@ -4,7 +4,7 @@ One stage = one batch job whose command is ``python -m pipeline.job <signature>.
 task on the compute node and computes it into the shared ``<signature>.partial/`` folder (``StageTask.run_here``).
 The Luigi worker waits for the job with ``scontrol show job``. Files beside the stage folder ``<signature>/``:
 
-- ``<signature>.request.json``: what the job runs (task module, class, ``to_str_params()``, import path, directory);
+- ``<signature>.request.json``: what the job runs (task module, class, ``to_str_params()``, directory);
 - ``<signature>.job``: one line per submitted job (``JOBID<TAB>time``); the last line is the stage's current job, so
   a rerun while that job is queued or running waits for it instead of submitting a duplicate;
 - ``<signature>.log``: stdout and stderr of the jobs (appended; a header line per submission);
@@ -171,14 +171,10 @@ def write_request(task: "StageTask", files: JobFiles) -> None:
     module = sys.modules[cls.__module__]
     if cls.__module__ == "__main__" or not getattr(module, "__file__", None):
         raise ClusterError(f"{cls.__name__}: a task submitted to the cluster must live in an importable module")
-    # the folder that makes `cls.__module__` importable (tests/ for a test helper module, the repo for pipeline.*)
-    depth = cls.__module__.count(".") + (Path(module.__file__).name == "__init__.py")
-    import_root = Path(module.__file__).resolve().parents[depth]
     request = {
         "module": cls.__module__,
         "class": cls.__name__,
         "params": task.to_str_params(),
-        "sys_path": list(dict.fromkeys([str(import_root), str(REPO_ROOT)])),
         "cwd": os.getcwd(),
         "signature": task.signature,
     }

@@ -18,7 +18,7 @@ import pytest
 from pipeline import artifacts
 from pipeline.cluster import JobFiles, cluster_config, job_resources, job_state, sbatch_command, write_request
 from pipeline.config import ConfigError, load_config
-from pipeline.job import load_task
+from pipeline.job import TRUSTED_MODULES_ENV, load_task
 from pipeline.tasks import ExpandPoses, SparsePoints
 from tests.slurm_tasks import FAILURE_MARKER, TinyGpuPower, TinyPower, TinySource, TinyTotal
 
@@ -57,7 +57,8 @@ def test_cluster_section_is_not_part_of_signatures(tmp_path):
     assert local.signature == slurm.signature and local.folder == slurm.folder
 
 
-def test_request_round_trip_and_sbatch_command(tmp_path):
+def test_request_round_trip_and_sbatch_command(tmp_path, monkeypatch):
+    monkeypatch.setenv(TRUSTED_MODULES_ENV, "tests.slurm_tasks")
     task = TinyGpuPower(scene="demo", workdir=str(tmp_path), set=SLURM + " cluster.gpus=1", power=3, delay=0.5)
     files = JobFiles(task.folder.root)
     files.root.parent.mkdir(parents=True)
@@ -93,7 +94,7 @@ def luigi_cmd(task: str, workdir: Path, *args: str, workers: int = 1) -> list[st
 
 def luigi_env() -> dict[str, str]:
     path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
-    return {**os.environ, "PYTHONPATH": path}
+    return {**os.environ, "PYTHONPATH": path, TRUSTED_MODULES_ENV: "tests.slurm_tasks"}  # the jobs inherit it
 
 
 def run_luigi(tmp_path: Path, task: str, workdir: Path, *args: str, workers: int = 1) -> subprocess.CompletedProcess:
