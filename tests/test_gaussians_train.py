@@ -173,3 +173,19 @@ def test_regularizer_hook(scene):
     stats = [trainer.step() for _ in range(5)]
     assert calls == [1, 2, 3, 4, 5] and stats[0]["reg"] > 0
     assert trainer.model.means.detach().norm(dim=-1).mean() < start
+
+
+@pytest.mark.parametrize("garbage", [b"", bytes(np.random.default_rng(3).integers(0, 256, 4096, dtype=np.uint8))])
+def test_corrupt_checkpoint_is_discarded_and_training_restarts(scene, tmp_path, caplog, garbage):
+    pts = init_points(tmp_path / "init.ply")
+    cfg = tiny_cfg(iterations=10)
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    ref.mkdir()
+    out.mkdir()
+    run_train_gaussians(scene, pts, cfg, ref)
+    (out / "checkpoint.pt").write_bytes(garbage)  # zero bytes, or random bytes
+    assert run_train_gaussians(scene, pts, cfg, out).iterations == 10
+    assert f"{out / 'checkpoint.pt'}: corrupt checkpoint" in caplog.text
+    a, b = read_ply(ref / "gaussians.ply"), read_ply(out / "gaussians.ply")
+    for name in a.params:  # trained from scratch: exactly the uninterrupted run
+        torch.testing.assert_close(a.params[name], b.params[name], rtol=0, atol=0)

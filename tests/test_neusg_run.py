@@ -122,6 +122,25 @@ def test_joint_run_resumes(inputs, finished, tmp_path):
     assert again.l_pt == pytest.approx(res.l_pt, rel=1e-3, abs=1e-6)
 
 
+def test_corrupt_checkpoint_restarts_both_sides_from_scratch(inputs, finished, tmp_path, caplog):
+    full, res = finished
+    out = tmp_path / "corrupt"
+
+    def interrupt(fraction: float, message: str) -> None:
+        if fraction >= 0.5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(inputs, out, progress=interrupt)
+    assert (out / "checkpoint.pt").exists()
+    (out / "neusg_checkpoint.pt").write_bytes(b"")  # the SDF side's checkpoint alone would resume inconsistently
+    again = run(inputs, out)
+    assert f"{out / 'neusg_checkpoint.pt'}: corrupt checkpoint" in caplog.text
+    assert "resumed" not in caplog.text
+    assert again.gaussian_phases == res.gaussian_phases and again.iterations == res.iterations
+    assert np.abs(read_sdf_h5(full / "sdf.h5").sdf - read_sdf_h5(out / "sdf.h5").sdf).max() < 1e-4
+
+
 def test_joint_run_with_extra_views(inputs, tmp_path):
     """SurfaceSplat + NeuSG constraints: the SDF also trains on a cycle's extra (novel) views."""
     extra = write_sphere_scene(tmp_path / "novel", n_train=3, n_test=0, resolution=20, split="extra", seed=3)

@@ -161,6 +161,19 @@ def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path, s
     assert np.allclose(read_sdf_h5(out / "sdf.h5").sdf, read_sdf_h5(ref / "sdf.h5").sdf, atol=1e-5)
 
 
+def test_corrupt_checkpoint_is_discarded_and_training_restarts(scene_dir, tmp_path, caplog):
+    cfg = coarse_cfg(iterations=20, render_test=False, resolution=20, hull_resolution=20)
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    ref.mkdir()
+    out.mkdir()
+    run_coarse_sdf(scene_dir, cfg, ref)
+    (out / "checkpoint.pt").write_bytes(b"PK\x03\x04" + bytes(range(256)) * 8)  # a zip header, then garbage
+    run_coarse_sdf(scene_dir, cfg, out)
+    assert f"{out / 'checkpoint.pt'}: corrupt checkpoint" in caplog.text
+    assert [int(r["iteration"]) for r in read_log(out / "log.csv")] == [10, 20]
+    assert np.allclose(read_sdf_h5(out / "sdf.h5").sdf, read_sdf_h5(ref / "sdf.h5").sdf, atol=1e-5)
+
+
 def test_fine_stage_consumes_extra_views(scene_dir, tmp_path):
     geom = GridGeometry.from_bbox(np.stack([CENTRE - 0.8, CENTRE + 0.8]), 20)
     init = tmp_path / "init.h5"

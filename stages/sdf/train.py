@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from stages import logger
-from stages.common import ProgressFn, config_to_dict, track
+from stages.common import ProgressFn, config_to_dict, read_checkpoint, track
 from stages.scene.model import View
 from stages.sdf import grid as G
 from stages.sdf.config import SDFTrainConfig
