@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -51,6 +52,21 @@ def test_identical_rerun_is_fast_and_does_nothing(one_cycle: Path) -> None:
     assert "ran successfully" not in log  # Luigi's summary lists nothing as run
     assert "complete ones were encountered" in log
     # how long it takes is measured in bench/pipeline.py (a timing here failed on a slow shared host: 12.7 s)
+
+
+def test_verify_passes_and_then_names_a_mesh_replaced_by_the_ground_truth(one_cycle: Path, tmp_path: Path) -> None:
+    args = ("--scene", "demo", "--config", "configs/tiny.yaml")
+    res = cli(one_cycle, "verify", *args)
+    assert "FAILED" not in res.stdout and " 0 failed" in res.stdout
+    work = tmp_path / "copy"
+    shutil.copytree(one_cycle, work)
+    (mesh,) = work.glob("demo/FineSDF/*/mesh.ply")
+    (gt,) = work.glob("demo/PrepareScene/*/gt_mesh.ply")
+    shutil.copy(gt, mesh)  # passing the ground truth off as the result
+    res = cli(work, "verify", *args, check=False)
+    assert res.returncode == 1 and "FAILED" in res.stdout and "mesh.ply: " in res.stdout
+    status = {line.split("  ")[0]: line for line in cli(work, "status", *args).stdout.splitlines()}
+    assert " invalid " in status["FineSDF[cycle 1]"] and " done " in status["CoarseSDF"]
 
 
 def test_second_cycle_runs_only_cycle_two_stages(one_cycle: Path) -> None:
