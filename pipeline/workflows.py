@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any, Optional
 
 import luigi
 
+from pipeline import artifacts
 from pipeline.base import StageTask
 from pipeline.tasks import (
     CoarseSDF,
@@ -114,9 +115,10 @@ class _Published(StageTask):
         """destination name -> file or folder inside a completed upstream/own folder."""
         return {}
 
-    def export_inputs(self) -> "ExportInputs":
-        """The final mesh / Gaussians / SDF (normalised frame) that ``result/`` and ``export`` map to the world."""
-        raise NotImplementedError
+    def export_inputs(self) -> Optional["ExportInputs"]:
+        """The final mesh / Gaussians / SDF (normalised frame) that ``result/`` and ``export`` map to the world
+        (None: the workflow publishes only ``published_files()``)."""
+        return None
 
     @property
     def result_dir(self) -> Path:
@@ -125,8 +127,10 @@ class _Published(StageTask):
     def complete(self) -> bool:
         if not super().complete():
             return False
-        stamp = self.result_dir / "SOURCE"
-        return stamp.exists() and stamp.read_text().strip() == str(self.folder.root)
+        try:  # result/ may be being replaced by a concurrent run (under its lock)
+            return (self.result_dir / "SOURCE").read_text().strip() == str(self.folder.root)
+        except FileNotFoundError:
+            return False
 
     def run(self) -> None:
         if not self.folder.is_complete():
@@ -134,20 +138,32 @@ class _Published(StageTask):
         self.publish()
 
     def publish(self) -> None:
+        """Copy ``published_files()`` to ``result/``: refused when a source is missing; built in ``result.partial/``
+        and renamed into place under the scene's result lock, so concurrent runs never mix or see a partial result."""
         from stages.export.run import write_results
 
-        tmp = self.result_dir.with_name("result.partial")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        for name, src in self.published_files().items():
-            if src.is_dir():
-                shutil.copytree(src, tmp / name)
-            elif src.exists():
-                shutil.copy2(src, tmp / name)
-        write_results(self.export_inputs(), tmp)  # mesh.ply, gaussians.ply, transform.json in the world frame
-        (tmp / "SOURCE").write_text(str(self.folder.root))
-        shutil.rmtree(self.result_dir, ignore_errors=True)
-        tmp.rename(self.result_dir)
+        files, inputs = self.published_files(), self.export_inputs()
+        sources = list(files.values())
+        if inputs is not None:
+            sources += [inputs.mesh, *([inputs.gaussians] if inputs.gaussians else [])]
+        missing = [str(src) for src in sources if not src.exists()]
+        if missing:
+            raise RuntimeError(f"{type(self).__name__}: not publishing {self.result_dir}, missing {', '.join(missing)}")
+        with artifacts.file_lock(self.scene_root / ".locks" / "result"):
+            if self.complete():  # an identical run published this folder while we waited
+                return
+            tmp = self.result_dir.with_name("result.partial")  # a killed run's leftover: ours while we hold the lock
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            for name, src in files.items():
+                if src.is_dir():
+                    shutil.copytree(src, tmp / name)
+                else:
+                    shutil.copy2(src, tmp / name)
+            if inputs is not None:
+                write_results(inputs, tmp)  # mesh.ply, gaussians.ply, transform.json in the world frame
+            (tmp / "SOURCE").write_text(str(self.folder.root))
+            artifacts.replace_folder(tmp, self.result_dir)
 
 
 class SurfaceSplatCycle(_Published):
