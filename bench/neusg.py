@@ -41,7 +41,7 @@ TARGET_NEUSG_S = 240.0
 # the last NeuSG without L_eik (the guidance alone on top of the SDF-only baseline).
 ABLATION = [
     ("fine SDF + 0.1 L_eik (no guidance)", {"pt_weight": 0.0, "scale_weight": 0.0, "align_weight": 0.0,
-                                            "gaussian_phase_steps": 0}),
+                                            "gaussian_phase_steps_frac": 0.0}),
     ("NeuSG: L_pt only", {"scale_weight": 0.0, "align_weight": 0.0}),
     ("NeuSG: L_pt + L_scale", {"align_weight": 0.0}),
     ("NeuSG: L_pt + L_scale + L_align, w_eik = 0", {"eikonal_weight": 0.0}),

@@ -90,8 +90,8 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
-  log_every: 100         # iterations between log.csv rows
-  checkpoint_every: 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+  log_every: 0           # iterations between log.csv rows (0 = auto: ~100 rows per run)
+  checkpoint_every: 0    # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
   render_test: true      # render the scene's test views into renders/test/ at the end
   render_chunk: 4096     # rays per chunk when rendering full images
   seed: 0                # random seed (ray batches, jitter, network init)
@@ -140,8 +140,8 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
   occupancy_every: 16    # iterations between refreshes of the near-surface occupancy grid
-  log_every: 100         # iterations between log.csv rows
-  checkpoint_every: 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+  log_every: 0           # iterations between log.csv rows (0 = auto: ~100 rows per run)
+  checkpoint_every: 0    # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
   render_test: true      # render the scene's test views into renders/test/ at the end
   render_chunk: 4096     # rays per chunk when rendering full images
   seed: 0                # random seed (ray batches, jitter, network init)
@@ -162,7 +162,7 @@ sample_points:          # SamplePoints: mesh depth samples + sparse background p
 gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gaussians/config.py)
   iterations: 7000      # optimisation steps, one training view each
   sh_degree: 3          # maximum spherical-harmonics degree
-  sh_increase_every: 1000  # raise the active SH degree by one every this many steps
+  sh_increase_every_frac: 0.142857  # SH degree +1 every this fraction of the run (7k: 1000; 0 = full at once)
   init_opacity: 0.1     # opacity of freshly initialised Gaussians
   position_lr_init: 1.6e-4  # position learning rate at step 0 (times the scene extent)
   position_lr_final: 1.6e-6  # position learning rate at the last step (times the scene extent)
@@ -171,19 +171,19 @@ gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gau
   scaling_lr: 5.0e-3    # learning rate of the log scales
   rotation_lr: 1.0e-3   # learning rate of the raw quaternions
   lambda_dssim: 0.2     # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
-  densify_from: 500     # first step of densification
-  densify_until: 3500   # last step of densification (about half of the iterations)
-  densify_every: 100    # densify / prune period in steps
+  densify_from_frac: 0.0714286  # densification starts after this fraction of the run (7k: step 500)
+  densify_until_frac: 0.5  # ... and stops at this fraction of the run (7k: step 3500)
+  densify_every_frac: 0.0142857  # densify / prune period, a fraction of the run (7k: every 100 steps)
   densify_grad_threshold: 2.0e-4  # mean NDC-space gradient norm above which a Gaussian is cloned or split
   percent_dense: 0.01   # clone if max scale <= percent_dense * extent, else split
-  opacity_reset_every: 3000  # reset opacities to min(o, 0.01) with this period (0 = never)
+  opacity_reset_every_frac: 0.428571  # opacities -> min(o, 0.01) every this fraction (7k: 3000; 0 = never)
   min_opacity: 0.005    # prune Gaussians more transparent than this
   max_screen_size: 0.0  # after the first reset, prune Gaussians with a screen radius above this (px; 0 = off)
   max_world_size: 0.1   # after the first opacity reset, prune Gaussians larger than this times the extent
   max_gaussians: 0      # stop cloning/splitting once the model holds this many Gaussians (0 = no cap)
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
-  checkpoint_every: 1000  # write checkpoint.pt every this many steps
-  log_every: 50         # append a row to log.csv every this many steps
+  checkpoint_every: 0   # write checkpoint.pt every this many steps (0 = auto: ~5 per run)
+  log_every: 0          # append a row to log.csv every this many steps (0 = auto: ~100 rows per run)
   seed: 0               # random seed
 expand_poses:           # ExpandPoses: new camera poses from the training cameras (stages/poses.py)
   mode: spline          # spline = between the training cameras, perturb = jittered around them
@@ -226,9 +226,8 @@ neusg:                  # NeuSG joint SDF + Gaussian optimisation (stages/neusg/
   align_to_gaussians: true  # L_align updates the Gaussian rotations (in the Gaussian phases)
   points_per_step: 0    # Gaussian centres drawn at random for L_pt / L_align per SDF step (0 = all)
   point_min_opacity: 0.0  # Gaussians more transparent than this give no L_pt / L_align (0 = all)
-  gaussian_phase_every: 100000  # SDF steps between Gaussian phases, in paper units (times schedule_ratio)
-  gaussian_phase_steps: 30000  # Gaussian steps per phase, in paper units (times schedule_ratio; 0 = none)
-  schedule_ratio: 0.0   # scale of the two above; 0 = fine_sdf.iterations / 500000 (the paper's pattern)
+  gaussian_phase_every_frac: 0.2  # a Gaussian phase after every this fraction of fine_sdf.iterations (paper: 100k)
+  gaussian_phase_steps_frac: 0.06  # Gaussian steps a phase, a fraction of fine_sdf.iterations (paper 30k; 0 = none)
   gaussian_position_lr_init: 1.6e-5  # centre learning rate at the first Gaussian step (times the extent)
   gaussian_position_lr_final: 1.6e-6  # centre learning rate at the last Gaussian step (times the extent)
   gaussian_scaling_lr: 5.0e-3  # learning rate of the log scales in the Gaussian phases

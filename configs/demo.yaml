@@ -16,8 +16,6 @@ coarse_sdf:
   tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient (few rays per voxel)
   grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient: few rays per voxel, Adam random-walks it otherwise
   diffuse_shortcut: true  # colour grid learns directly (a few hundred iterations are too few for the MLP path)
-  log_every: 50         # log rows for a short run
-  checkpoint_every: 200 # checkpoints for a short run
 mesh:
   resolution: 128       # marching cubes at 128^3 instead of 512^3
 fine_sdf:
@@ -35,20 +33,12 @@ fine_sdf:
   tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient
   grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient (as coarse_sdf)
   diffuse_shortcut: true  # as coarse_sdf (the carried-over feature grid keeps its meaning)
-  log_every: 50         # log rows for a short run
-  checkpoint_every: 200 # checkpoints for a short run
 sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
-gaussians:              # 7k-iteration graphdeco schedule scaled to 600 (<= 2.5 min on 2 cores)
-  iterations: 600       # instead of 7000
-  sh_increase_every: 100  # SH degree 3 reached at step 300
-  densify_from: 50      # instead of 500
-  densify_until: 300    # half of the run, as at full size
-  densify_every: 25     # instead of 100 (2.5 passes over 10 views per densification)
-  opacity_reset_every: 250  # one reset, at ~3/7 of the run as at full size
+gaussians:              # graphdeco's schedule, as fractions of the run, at 600 steps (<= 2.5 min on 2 cores)
+  iterations: 600       # instead of 7000: SH +1 every 86 steps, densify 43..300, one opacity reset at 257
+  densify_every_frac: 0.0416667  # every 25 steps, not 9: 2.5 passes over the 10 views gather each densification's gradients
   max_gaussians: 20000  # cap on the model size (CPU budget)
-  checkpoint_every: 200 # checkpoints for a short run
-  log_every: 20         # log rows for a short run
 expand_poses: {}
 novel_views: {}
 tsdf:

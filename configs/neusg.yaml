@@ -11,19 +11,19 @@ fine_sdf:
   iterations: 500000    # NeuSG's 500k SDF steps (the grid converges much sooner; lower it with the baseline in mind)
   batch_rays: 1024      # NeuSG: 1024 rays a step
   upsample_at: [375000] # progressive upsampling 160^3 -> 256^3 at 3/4 of the run, as the fine stage's default
-  log_every: 1000       # log.csv rows every 1000 steps
-  checkpoint_every: 20000  # a 256^3 checkpoint is large: write one every 20k steps
 
 gaussians:
-  iterations: 30000     # NeuSG starts from a fully trained 3DGS (graphdeco's 30k steps)
-  densify_until: 15000  # graphdeco: densify until half of the run
+  iterations: 30000     # NeuSG starts from a fully trained 3DGS (graphdeco's 30k steps; densify until half of it)
+  sh_increase_every_frac: 0.0333333  # graphdeco's 30k schedule keeps the 7k one's steps: SH +1 every 1000 ...
+  densify_from_frac: 0.0166667  # ... densify after step 500 ...
+  densify_every_frac: 0.00333333  # ... every 100 steps ...
+  opacity_reset_every_frac: 0.1  # ... and reset the opacities every 3000
 
 neusg:
   eikonal_weight: 0.1   # NeuSG's weights (also the defaults), listed for visibility
   pt_weight: 1.0        # L_pt: Gaussian centres onto the zero level set
   scale_weight: 100.0   # L_scale: flat Gaussians (paper: -> ~1e-8 at convergence)
   align_weight: 1.0     # L_align: thin axis along the SDF normal (paper: -> ~1e-3 at convergence)
-  gaussian_phase_every: 100000  # a Gaussian phase every 100k SDF steps ...
-  gaussian_phase_steps: 30000   # ... of 30k Gaussian steps
-  schedule_ratio: 1.0   # the two above are used as they are (500k SDF steps = the paper's budget)
+  gaussian_phase_every_frac: 0.2  # a Gaussian phase every 100k of the 500k SDF steps (also the default) ...
+  gaussian_phase_steps_frac: 0.06  # ... of 30k Gaussian steps
   points_per_step: 0    # every Gaussian centre in L_pt each SDF step (the paper's sum over the Gaussians)

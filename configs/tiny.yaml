@@ -1,5 +1,6 @@
 # Test preset: a tiny demo scene and a few iterations per stage, so an end-to-end run takes seconds.
-# Used by tests/ (and handy for smoke runs). Only the keys that differ from configs/default.yaml.
+# Used by tests/ (and handy for smoke runs). Only the keys that differ from configs/default.yaml; log rows and
+# checkpoints follow the run length (log_every / checkpoint_every = 0: auto).
 demo:
   resolution: 48        # tiny images
   n_train: 6            # a few training views
@@ -17,8 +18,6 @@ coarse_sdf:
   hull_resolution: 24   # tiny carving grid
   inv_s_end: 60.0       # a short schedule
   diffuse_shortcut: true  # as demo
-  log_every: 10         # log rows for a short run
-  checkpoint_every: 20  # exercises checkpointing
 mesh:
   resolution: 40        # tiny marching-cubes grid
 fine_sdf:
@@ -33,21 +32,17 @@ fine_sdf:
   inv_s_start: 60.0     # continue from the tiny coarse schedule
   inv_s_end: 120.0      # a short schedule
   diffuse_shortcut: true  # as demo
-  log_every: 10         # log rows for a short run
-  checkpoint_every: 20  # exercises checkpointing
 sample_points:
   points_per_view: 200  # a few hundred mesh samples
 gaussians:
   iterations: 30        # seconds
   sh_degree: 1          # small SH
-  sh_increase_every: 10 # exercises the SH schedule
-  densify_from: 5       # exercises densification ...
-  densify_until: 25     # ...
-  densify_every: 5      # ...
-  opacity_reset_every: 0  # no reset: 30 steps are too few to recover from it
+  sh_increase_every_frac: 0.333333  # SH degree 1 at step 10 (exercises the SH schedule)
+  densify_from_frac: 0.166667  # densify after step 5 ...
+  densify_until_frac: 0.833333  # ... until step 25 ...
+  densify_every_frac: 0.166667  # ... every 5 steps (the default fractions would densify every step)
+  opacity_reset_every_frac: 0.0  # no reset: 30 steps are too few to recover from it
   max_gaussians: 3000   # small model
-  checkpoint_every: 10  # exercises checkpointing
-  log_every: 5          # log rows for a short run
 expand_poses:
   n_views: 2            # two novel views
 novel_views: {}
@@ -57,7 +52,6 @@ tsdf:
 evaluate:
   n_samples: 20000      # seconds, not minutes
 neusg:
-  gaussian_phase_every: 15  # two Gaussian phases (mid-run and at the end) of the 30 fine_sdf iterations ...
-  gaussian_phase_steps: 3   # ... of a few Gaussian steps each
-  schedule_ratio: 1.0   # the two above as they are
+  gaussian_phase_every_frac: 0.5  # two Gaussian phases (mid-run and at the end) of the 30 fine_sdf iterations ...
+  gaussian_phase_steps_frac: 0.1  # ... of 3 Gaussian steps each
   points_per_step: 256  # a few Gaussian centres per SDF step

@@ -1,6 +1,7 @@
-"""Small utilities shared by every stage: progress reporting, devices, input errors."""
+"""Small utilities shared by every stage: progress reporting, step schedules, devices, input errors."""
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import asdict, fields, is_dataclass
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, TypeVar
@@ -60,6 +61,21 @@ def track(
                 bar.set_postfix_str(extra, refresh=False)
             progress((i + 1) / max(total, 1), msg)
     bar.close()
+
+
+# Auto cadence (log_every / checkpoint_every = 0): about this many log.csv rows and checkpoints per run.
+LOG_ROWS_PER_RUN = 100
+CHECKPOINTS_PER_RUN = 5
+
+
+def steps_of(fraction: float, iterations: int) -> int:
+    """Step count of ``fraction`` of a run of ``iterations`` steps: rounded half up, at least 1."""
+    return max(int(math.floor(fraction * iterations + 0.5)), 1)
+
+
+def every_or_auto(every: int, iterations: int, per_run: int) -> int:
+    """A period in steps: ``every`` when > 0, else (0 = auto) the period giving about ``per_run`` events a run."""
+    return every if every > 0 else steps_of(1.0 / per_run, iterations)
 
 
 def resolve_device(name: str = "auto") -> "torch.device":

@@ -49,8 +49,9 @@ def init_points(path: Path, n: int = 20) -> Path:
 
 def tiny_cfg(**kw) -> GaussiansConfig:
     base = dict(
-        iterations=40, sh_degree=1, sh_increase_every=20, densify_from=5, densify_until=30, densify_every=5,
-        densify_grad_threshold=1e-4, opacity_reset_every=0, checkpoint_every=10, log_every=5, backend="reference",
+        iterations=40, sh_degree=1, sh_increase_every_frac=0.5, densify_from_frac=0.125, densify_until_frac=0.75,
+        densify_every_frac=0.125, densify_grad_threshold=1e-4, opacity_reset_every_frac=0.0, checkpoint_every=10,
+        log_every=5, backend="reference",
     )
     return GaussiansConfig(**{**base, **kw})
 

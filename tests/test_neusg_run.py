@@ -45,7 +45,7 @@ SDF_CFG = FineSDFConfig(
     checkpoint_every=5, net_width=16, net_depth=1, feature_channels=4, position_freqs=2, viewdir_freqs=2,
     inv_s_start=20.0, inv_s_end=60.0, lr_sdf=5e-3,
 )  # fmt: skip
-CFG = NeuSGConfig(gaussian_phase_every=10, gaussian_phase_steps=6, schedule_ratio=1.0, gaussian_rotation_lr=0.02,
+CFG = NeuSGConfig(gaussian_phase_every_frac=0.5, gaussian_phase_steps_frac=0.3, gaussian_rotation_lr=0.02,
                   gaussian_scaling_lr=0.02, gaussian_backend="torch")  # fmt: skip
 MESH = MeshConfig(resolution=32)
 
@@ -66,8 +66,10 @@ def test_phase_schedule_scales_the_paper_pattern():
     paper = NeuSGConfig()
     assert phase_schedule(paper, 500_000) == ([100_000, 200_000, 300_000, 400_000, 500_000], 30_000)
     assert phase_schedule(paper, 20_000) == ([4000, 8000, 12000, 16000, 20000], 1200)
-    assert phase_schedule(replace(paper, gaussian_phase_steps=0), 20_000) == ([], 0)
-    assert phase_schedule(replace(paper, schedule_ratio=0.001), 300) == ([100, 200, 300], 30)
+    assert phase_schedule(replace(paper, gaussian_phase_steps_frac=0.0), 20_000) == ([], 0)
+    assert phase_schedule(paper, 300) == ([60, 120, 180, 240, 300], 18)
+    assert phase_schedule(paper, 10) == ([2, 4, 6, 8, 10], 1)  # 0.6 Gaussian steps a phase round up to one
+    assert phase_schedule(replace(paper, gaussian_phase_every_frac=0.3), 25) == ([8, 16, 24], 2)  # 7.5, 1.5: up
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +130,8 @@ def test_joint_run_with_extra_views(inputs, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     sdf_cfg = replace(SDF_CFG, iterations=10, upsample_at=(), render_test=False)
-    res = run_joint_sdf(inputs["scene"], inputs["sdf"], inputs["gaussians"], replace(CFG, gaussian_phase_steps=2),
-                        sdf_cfg, MESH, out, extra_scene_dirs=[extra])  # fmt: skip
+    cfg = replace(CFG, gaussian_phase_every_frac=1.0, gaussian_phase_steps_frac=0.2)  # one phase of 2 steps, at the end
+    res = run_joint_sdf(inputs["scene"], inputs["sdf"], inputs["gaussians"], cfg, sdf_cfg, MESH, out,
+                        extra_scene_dirs=[extra])  # fmt: skip
     assert res.n_train_views == 4 and res.n_extra_views == 3 and res.gaussian_phases == 1
     assert (out / "mesh.ply").exists() and (out / "gaussians.ply").exists()

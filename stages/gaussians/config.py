@@ -1,12 +1,15 @@
 """Typed configuration of the 3DGS stages: SamplePoints, TrainGaussians, RenderNovelViews.
 
 Defaults are the paper settings at full size (SurfaceSplat: ~5k mesh samples per view, 3DGS 7k iterations with
-graphdeco's learning rates, densification from 500 every 100, opacity reset at 3k).
+graphdeco's learning rates, densification from 500 every 100, opacity reset at 3k). The 3DGS schedule is given as
+fractions of ``iterations`` (``*_frac``) so that it follows the budget; at 7k iterations it is graphdeco's in steps.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Literal
+
+from stages.common import steps_of
 
 InitMode = Literal["colmap", "mesh", "mesh+colmap"]
 Backend = Literal["auto", "torch", "reference", "gsplat"]
@@ -30,7 +33,7 @@ class GaussiansConfig:
 
     iterations: int = 7000  # optimisation steps, one training view each
     sh_degree: int = 3  # maximum spherical-harmonics degree
-    sh_increase_every: int = 1000  # raise the active SH degree by one every this many steps
+    sh_increase_every_frac: float = 0.142857  # SH degree +1 every this fraction of the run (7k: 1000; 0 = full at once)
     init_opacity: float = 0.1  # opacity of freshly initialised Gaussians
     position_lr_init: float = 1.6e-4  # position learning rate at step 0 (times the scene extent)
     position_lr_final: float = 1.6e-6  # position learning rate at the last step (times the scene extent)
@@ -39,20 +42,42 @@ class GaussiansConfig:
     scaling_lr: float = 5e-3  # learning rate of the log scales
     rotation_lr: float = 1e-3  # learning rate of the raw quaternions
     lambda_dssim: float = 0.2  # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
-    densify_from: int = 500  # first step of densification
-    densify_until: int = 3500  # last step of densification (about half of the iterations)
-    densify_every: int = 100  # densify / prune period in steps
+    densify_from_frac: float = 0.0714286  # densification starts after this fraction of the run (7k: step 500)
+    densify_until_frac: float = 0.5  # ... and stops at this fraction of the run (7k: step 3500)
+    densify_every_frac: float = 0.0142857  # densify / prune period, a fraction of the run (7k: every 100 steps)
     densify_grad_threshold: float = 2e-4  # mean NDC-space gradient norm above which a Gaussian is cloned or split
     percent_dense: float = 0.01  # clone if max scale <= percent_dense * extent, else split
-    opacity_reset_every: int = 3000  # reset opacities to min(o, 0.01) with this period (0 = never)
+    opacity_reset_every_frac: float = 0.428571  # opacities -> min(o, 0.01) every this fraction (7k: 3000; 0 = never)
     min_opacity: float = 0.005  # prune Gaussians more transparent than this
     max_screen_size: float = 0.0  # after the first reset, prune Gaussians with a screen radius above this (px; 0 = off)
     max_world_size: float = 0.1  # after the first opacity reset, prune Gaussians larger than this times the extent
     max_gaussians: int = 0  # stop cloning/splitting once the model holds this many Gaussians (0 = no cap)
     backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
-    checkpoint_every: int = 1000  # write checkpoint.pt every this many steps
-    log_every: int = 50  # append a row to log.csv every this many steps
+    checkpoint_every: int = 0  # write checkpoint.pt every this many steps (0 = auto: ~5 per run)
+    log_every: int = 0  # append a row to log.csv every this many steps (0 = auto: ~100 rows per run)
     seed: int = 0  # random seed
+
+    def schedule(self) -> GaussianSchedule:
+        """The schedule in steps of this run: each fraction times ``iterations``, rounded, >= 1 (0 stays 0)."""
+        steps = lambda frac: steps_of(frac, self.iterations) if frac > 0 else 0  # noqa: E731
+        return GaussianSchedule(
+            sh_increase_every=steps(self.sh_increase_every_frac),
+            densify_from=steps(self.densify_from_frac),
+            densify_until=steps(self.densify_until_frac),
+            densify_every=steps_of(self.densify_every_frac, self.iterations),
+            opacity_reset_every=steps(self.opacity_reset_every_frac),
+        )
+
+
+@dataclass(frozen=True)
+class GaussianSchedule:
+    """The 3DGS schedule of one run in steps (graphdeco's quantities, from :meth:`GaussiansConfig.schedule`)."""
+
+    sh_increase_every: int  # raise the active SH degree by one every this many steps (0 = full degree at once)
+    densify_from: int  # densify after this step ...
+    densify_until: int  # ... and before this one (gradient statistics are gathered before it too)
+    densify_every: int  # densify / prune period
+    opacity_reset_every: int  # opacity reset period before densify_until (0 = never)
 
 
 @dataclass

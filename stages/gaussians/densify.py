@@ -86,6 +86,7 @@ class Densifier:
 
     def __init__(self, cfg: GaussiansConfig, extent: float, n: int, device: torch.device):
         self.cfg = cfg
+        self.schedule = cfg.schedule()
         self.extent = float(extent)
         self.grad_accum = torch.zeros(n, device=device)  # [N] summed NDC gradient norms
         self.count = torch.zeros(n, device=device)  # [N] number of views the Gaussian was visible in
@@ -116,11 +117,12 @@ class Densifier:
 
     def step(self, model: GaussianModel, optimizer: torch.optim.Optimizer, step: int) -> DensifyStats:
         """Run the schedule after optimiser step ``step`` (1-based, as graphdeco counts)."""
-        cfg = self.cfg
+        sched = self.schedule
         stats = DensifyStats()
-        if step < cfg.densify_until and step > cfg.densify_from and step % cfg.densify_every == 0:
-            stats = self.densify_and_prune(model, optimizer, prune_big=step > cfg.opacity_reset_every > 0)
-        if cfg.opacity_reset_every > 0 and step % cfg.opacity_reset_every == 0 and step < cfg.densify_until:
+        if sched.densify_from < step < sched.densify_until and step % sched.densify_every == 0:
+            stats = self.densify_and_prune(model, optimizer, prune_big=step > sched.opacity_reset_every > 0)
+        reset = sched.opacity_reset_every
+        if reset > 0 and step % reset == 0 and step < sched.densify_until:
             reset_opacity(model, optimizer)
         return stats
 

@@ -18,7 +18,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress, track
+from stages.common import (
+    CHECKPOINTS_PER_RUN, LOG_ROWS_PER_RUN, InputError, ProgressFn, every_or_auto, no_progress, track,
+)
 from stages.gaussians.config import GaussiansConfig
 from stages.gaussians.densify import Densifier
 from stages.gaussians.model import GaussianModel
@@ -161,6 +163,8 @@ class GaussianTrainer:
         self.model = model.to(device)
         self.optimizer = make_optimizer(self.model, cfg, self.extent)
         self.densifier = Densifier(cfg, self.extent, len(self.model), device)
+        self.schedule = self.densifier.schedule
+        self.log_every = every_or_auto(cfg.log_every, cfg.iterations, LOG_ROWS_PER_RUN)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.order: list[int] = []
         self.step_count = 0  # optimisation steps done
@@ -170,9 +174,9 @@ class GaussianTrainer:
 
     @property
     def sh_degree(self) -> int:
-        """Active SH degree: +1 every ``sh_increase_every`` steps up to the model's maximum."""
-        every = max(self.cfg.sh_increase_every, 1)
-        return min(self.model.max_sh_degree, self.step_count // every)
+        """Active SH degree: +1 every ``schedule.sh_increase_every`` steps up to the model's maximum (0: at once)."""
+        every = self.schedule.sh_increase_every
+        return self.model.max_sh_degree if every == 0 else min(self.model.max_sh_degree, self.step_count // every)
 
     def _next_view(self) -> int:
         if not self.order:  # a fresh random permutation of the views each epoch, as graphdeco does
@@ -198,7 +202,7 @@ class GaussianTrainer:
             loss = loss + reg
         loss.backward()
         with torch.no_grad():
-            if step < cfg.densify_until and out.means2d.grad is not None:
+            if step < self.schedule.densify_until and out.means2d.grad is not None:
                 self.densifier.update(out.means2d.grad, out.radii, view.width, view.height)
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
@@ -216,7 +220,7 @@ class GaussianTrainer:
             "position_lr": lr,
             "elapsed_s": round(self.elapsed, 2),
         }
-        if step % max(cfg.log_every, 1) == 0 or step == cfg.iterations:
+        if step % self.log_every == 0 or step == cfg.iterations:
             self.log.append(stats)
         return stats
 
@@ -333,9 +337,10 @@ def run_train_gaussians(
     def postfix() -> str:
         return f"loss {last.get('loss', 0):.4f} N={last.get('n_gaussians', 0)}"
 
+    checkpoint_every = every_or_auto(cfg.checkpoint_every, cfg.iterations, CHECKPOINTS_PER_RUN)
     for _ in track(steps, total=len(steps), desc="3DGS", progress=progress, every=10, postfix=postfix):
         last = trainer.step()
-        if trainer.step_count % max(cfg.checkpoint_every, 1) == 0:
+        if trainer.step_count % checkpoint_every == 0:
             trainer.save_checkpoint(ckpt)
     trainer.save_checkpoint(ckpt)
 

@@ -2,16 +2,14 @@
 
 The SDF side's own settings (iterations, rays per batch, learning rates, resolutions, regularisers) are the
 ``fine_sdf`` section (:class:`stages.sdf.config.FineSDFConfig`); this section holds the guidance terms, their
-weights and routing, the phase schedule and the Gaussian learning rates of the joint stage.
+weights and routing, the phase schedule (fractions of ``fine_sdf.iterations``) and the Gaussian learning rates of
+the joint stage.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from stages.gaussians.config import Backend
-
-# The paper's SDF budget (NeuS steps); the phase schedule is given in these units and scaled to the run's budget.
-PAPER_SDF_ITERATIONS = 500_000
 
 
 @dataclass
@@ -29,9 +27,8 @@ class NeuSGConfig:
     align_to_gaussians: bool = True  # L_align updates the Gaussian rotations (in the Gaussian phases)
     points_per_step: int = 0  # Gaussian centres drawn at random for L_pt / L_align per SDF step (0 = all)
     point_min_opacity: float = 0.0  # Gaussians more transparent than this give no L_pt / L_align (0 = all)
-    gaussian_phase_every: int = 100000  # SDF steps between Gaussian phases, in paper units (times schedule_ratio)
-    gaussian_phase_steps: int = 30000  # Gaussian steps per phase, in paper units (times schedule_ratio; 0 = none)
-    schedule_ratio: float = 0.0  # scale of the two above; 0 = fine_sdf.iterations / 500000 (the paper's pattern)
+    gaussian_phase_every_frac: float = 0.2  # a Gaussian phase after every this fraction of the SDF steps (paper: 100k)
+    gaussian_phase_steps_frac: float = 0.06  # Gaussian steps a phase, a fraction of the SDF steps (paper 30k; 0 = none)
     gaussian_position_lr_init: float = 1.6e-5  # centre learning rate at the first Gaussian step (times the extent)
     gaussian_position_lr_final: float = 1.6e-6  # centre learning rate at the last Gaussian step (times the extent)
     gaussian_scaling_lr: float = 5e-3  # learning rate of the log scales in the Gaussian phases

@@ -1,10 +1,11 @@
 """NeuSG joint optimisation: the fine-SDF trainer and the 3DGS trainer on one scene, tied by the guidance losses.
 
 The SDF is refined with the fine stage's photometric training (``L_rgb`` + its regularisers, ``w_eik L_eik``) plus
-``w_pt L_pt`` (+ ``w_align L_align`` if routed to the SDF) from the fixed Gaussian centres; every
-``gaussian_phase_every`` SDF steps a Gaussian phase of ``gaussian_phase_steps`` steps optimises the Gaussians with
-their own L1 + D-SSIM on the training views plus ``w_pt L_pt + w_scale L_scale + w_align L_align`` against the fixed
-SDF. Both models, renderers and training loops are the SDF and Gaussian stages' own.
+``w_pt L_pt`` (+ ``w_align L_align`` if routed to the SDF) from the fixed Gaussian centres; after every
+``gaussian_phase_every_frac`` of the SDF steps, a Gaussian phase (``gaussian_phase_steps_frac`` of the SDF steps in
+Gaussian steps) optimises the Gaussians with their own L1 + D-SSIM on the training views plus
+``w_pt L_pt + w_scale L_scale + w_align L_align`` against the fixed SDF. Both models, renderers and training loops are
+the SDF and Gaussian stages' own.
 """
 from __future__ import annotations
 
@@ -18,11 +19,11 @@ import numpy as np
 import torch
 
 from stages import logger
-from stages.common import ProgressFn, no_progress, track
+from stages.common import ProgressFn, no_progress, steps_of, track
 from stages.gaussians.config import GaussiansConfig
 from stages.gaussians.ply import read_ply, write_ply
 from stages.gaussians.train import GaussianTrainer
-from stages.neusg.config import PAPER_SDF_ITERATIONS, NeuSGConfig
+from stages.neusg.config import NeuSGConfig
 from stages.neusg.guidance import Guidance
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.config import FineSDFConfig, MeshConfig
@@ -66,13 +67,11 @@ class NeuSGResult:
 
 def phase_schedule(cfg: NeuSGConfig, iterations: int) -> tuple[list[int], int]:
     """SDF iterations at which a Gaussian phase runs (before that iteration; ``iterations`` = after the last) and
-    the Gaussian steps per phase, both scaled from the paper's units by ``schedule_ratio``."""
-    ratio = cfg.schedule_ratio or iterations / PAPER_SDF_ITERATIONS
-    steps = int(round(cfg.gaussian_phase_steps * ratio))
-    if steps <= 0:
+    the Gaussian steps per phase, both fractions of the run's ``iterations`` SDF steps (rounded, >= 1)."""
+    if cfg.gaussian_phase_steps_frac <= 0:
         return [], 0
-    every = max(int(round(cfg.gaussian_phase_every * ratio)), 1)
-    return list(range(every, iterations + 1, every)), steps
+    every = steps_of(cfg.gaussian_phase_every_frac, iterations)
+    return list(range(every, iterations + 1, every)), steps_of(cfg.gaussian_phase_steps_frac, iterations)
 
 
 def gaussian_config(cfg: NeuSGConfig, total_steps: int) -> GaussiansConfig:
@@ -80,13 +79,13 @@ def gaussian_config(cfg: NeuSGConfig, total_steps: int) -> GaussiansConfig:
     no opacity reset, NeuSG's learning rates for centres, scales and rotations (graphdeco's for the rest)."""
     return GaussiansConfig(
         iterations=max(total_steps, 1),
-        sh_increase_every=1,
+        sh_increase_every_frac=0.0,
         position_lr_init=cfg.gaussian_position_lr_init,
         position_lr_final=cfg.gaussian_position_lr_final,
         scaling_lr=cfg.gaussian_scaling_lr,
         rotation_lr=cfg.gaussian_rotation_lr,
-        densify_until=0,
-        opacity_reset_every=0,
+        densify_until_frac=0.0,
+        opacity_reset_every_frac=0.0,
         backend=cfg.gaussian_backend,
         log_every=max(total_steps, 1),
         seed=cfg.seed,
@@ -148,14 +147,14 @@ class JointRun:
             self.trainer.regrid(GridGeometry.from_bbox(self.bbox, self.upsample[it]))
         if it in self.phases and it not in self.phases_done:
             self.run_phase(it)
-        elif it and it % self.trainer.cfg.checkpoint_every == 0:
+        elif it and it % self.trainer.checkpoint_every == 0:
             self.save()  # the SDF trainer has just written its checkpoint at this iteration
 
     def run_phase(self, it: int) -> None:
         """One Gaussian phase against the current (fixed) SDF; both sides are checkpointed at SDF iteration ``it``."""
         self.trainer.save_checkpoint(self.out_dir)
         t0 = time.perf_counter()
-        log_every = self.trainer.cfg.log_every
+        log_every = self.trainer.log_every
         window: list[dict[str, float]] = []
         desc = f"NeuSG Gaussian phase {len(self.phases_done) + 1}/{len(self.phases)}"
         for k in track(range(self.phase_steps), self.phase_steps, desc):

@@ -46,8 +46,8 @@ class SDFTrainConfig:
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
     occupancy_every: int = 16  # iterations between refreshes of the near-surface occupancy grid
-    log_every: int = 100  # iterations between log.csv rows
-    checkpoint_every: int = 1000  # iterations between checkpoints (resume when called again on the same out_dir)
+    log_every: int = 0  # iterations between log.csv rows (0 = auto: ~100 rows per run)
+    checkpoint_every: int = 0  # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
     render_test: bool = True  # render the scene's test views into renders/test/ at the end
     render_chunk: int = 4096  # rays per chunk when rendering full images
     seed: int = 0  # random seed (ray batches, jitter, network init)

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from stages import logger
-from stages.common import ProgressFn, config_to_dict, track
+from stages.common import CHECKPOINTS_PER_RUN, LOG_ROWS_PER_RUN, ProgressFn, config_to_dict, every_or_auto, track
 from stages.scene.model import View
 from stages.sdf import grid as G
 from stages.sdf.config import SDFTrainConfig
@@ -124,6 +124,8 @@ class Trainer:
         self.iteration = 0
         self.rows: list[dict] = []
         self.elapsed = 0.0
+        self.log_every = every_or_auto(cfg.log_every, cfg.iterations, LOG_ROWS_PER_RUN)  # iterations per log row
+        self.checkpoint_every = every_or_auto(cfg.checkpoint_every, cfg.iterations, CHECKPOINTS_PER_RUN)
         self._reset_grid_state()
 
     def _reset_grid_state(self, raw_sdf: Optional[torch.Tensor] = None) -> None:
@@ -318,10 +320,10 @@ class Trainer:
             window.append(last)
             self.iteration = it + 1
             self.elapsed = time.perf_counter() - t0
-            if self.iteration % cfg.log_every == 0 or self.iteration == cfg.iterations:
+            if self.iteration % self.log_every == 0 or self.iteration == cfg.iterations:
                 self.rows.append(self._log_row(window))
                 window = []
-            if self.iteration % cfg.checkpoint_every == 0 and self.iteration < cfg.iterations:
+            if self.iteration % self.checkpoint_every == 0 and self.iteration < cfg.iterations:
                 self.save_checkpoint(out_dir)
 
     def _log_row(self, window: Sequence[StepStats]) -> dict:
