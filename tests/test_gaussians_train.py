@@ -82,6 +82,16 @@ def test_training_reduces_loss_and_densifies(scene, tmp_path):
     assert sizes[-1] > 20 and trainer.sh_degree == 1
 
 
+def test_trainer_resolves_auto_cadence(scene):
+    s = Scene.load(scene)
+    model = GaussianModel.from_points(np.zeros((4, 3)), np.full((4, 3), 0.5), sh_degree=1)
+    auto = GaussianTrainer(model, s.train_views, s.background_rgb, tiny_cfg(iterations=600, log_every=0,
+                           checkpoint_every=0), torch.device("cpu"))  # fmt: skip
+    assert (auto.log_every, auto.checkpoint_every) == (6, 120)
+    explicit = GaussianTrainer(model, s.train_views, s.background_rgb, tiny_cfg(iterations=600), torch.device("cpu"))
+    assert (explicit.log_every, explicit.checkpoint_every) == (5, 10)
+
+
 def test_densify_clone_split_prune_reset():
     cfg = tiny_cfg(percent_dense=0.01, min_opacity=0.005)
     means = torch.tensor([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])

@@ -164,7 +164,8 @@ class GaussianTrainer:
         self.optimizer = make_optimizer(self.model, cfg, self.extent)
         self.densifier = Densifier(cfg, self.extent, len(self.model), device)
         self.schedule = self.densifier.schedule
-        self.log_every = every_or_auto(cfg.log_every, cfg.iterations, LOG_ROWS_PER_RUN)
+        self.log_every = every_or_auto(cfg.log_every, cfg.iterations, LOG_ROWS_PER_RUN)  # steps per log row
+        self.checkpoint_every = every_or_auto(cfg.checkpoint_every, cfg.iterations, CHECKPOINTS_PER_RUN)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.order: list[int] = []
         self.step_count = 0  # optimisation steps done
@@ -337,10 +338,9 @@ def run_train_gaussians(
     def postfix() -> str:
         return f"loss {last.get('loss', 0):.4f} N={last.get('n_gaussians', 0)}"
 
-    checkpoint_every = every_or_auto(cfg.checkpoint_every, cfg.iterations, CHECKPOINTS_PER_RUN)
     for _ in track(steps, total=len(steps), desc="3DGS", progress=progress, every=10, postfix=postfix):
         last = trainer.step()
-        if trainer.step_count % checkpoint_every == 0:
+        if trainer.step_count % trainer.checkpoint_every == 0:
             trainer.save_checkpoint(ckpt)
     trainer.save_checkpoint(ckpt)
 
