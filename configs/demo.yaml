@@ -37,7 +37,7 @@ sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
 gaussians:              # graphdeco's schedule, as fractions of the run, at 600 steps (<= 2.5 min on 2 cores)
   iterations: 600       # instead of 7000: SH +1 every 86 steps, densify 43..300, one opacity reset at 257
-  densify_every_frac: 0.0416667  # every 25 steps, not 9: 2.5 passes over the 10 views gather each densification's gradients
+  densify_every_frac: 0.0416667  # 25 steps, not the default's 9: 2.5 passes over the 10 views per densification
   max_gaussians: 20000  # cap on the model size (CPU budget)
 expand_poses: {}
 novel_views: {}
