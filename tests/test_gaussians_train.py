@@ -49,8 +49,9 @@ def init_points(path: Path, n: int = 20) -> Path:
 
 def tiny_cfg(**kw) -> GaussiansConfig:
     base = dict(
-        iterations=40, sh_degree=1, sh_increase_every=20, densify_from=5, densify_until=30, densify_every=5,
-        densify_grad_threshold=1e-4, opacity_reset_every=0, checkpoint_every=10, log_every=5, backend="reference",
+        iterations=40, sh_degree=1, sh_increase_every_frac=0.5, densify_from_frac=0.125, densify_until_frac=0.75,
+        densify_every_frac=0.125, densify_grad_threshold=1e-4, opacity_reset_every_frac=0.0, checkpoint_every=10,
+        log_every=5, backend="reference",
     )
     return GaussiansConfig(**{**base, **kw})
 
@@ -79,6 +80,16 @@ def test_training_reduces_loss_and_densifies(scene, tmp_path):
     after, _ = trainer.evaluate(s.train_views)
     assert after > before + 3.0, (before, after)
     assert sizes[-1] > 20 and trainer.sh_degree == 1
+
+
+def test_trainer_resolves_auto_cadence(scene):
+    s = Scene.load(scene)
+    model = GaussianModel.from_points(np.zeros((4, 3)), np.full((4, 3), 0.5), sh_degree=1)
+    auto = GaussianTrainer(model, s.train_views, s.background_rgb, tiny_cfg(iterations=600, log_every=0,
+                           checkpoint_every=0), torch.device("cpu"))  # fmt: skip
+    assert (auto.log_every, auto.checkpoint_every) == (6, 120)
+    explicit = GaussianTrainer(model, s.train_views, s.background_rgb, tiny_cfg(iterations=600), torch.device("cpu"))
+    assert (explicit.log_every, explicit.checkpoint_every) == (5, 10)
 
 
 def test_densify_clone_split_prune_reset():
