@@ -8,6 +8,7 @@ bench/results/ablation.md / .csv / .json, with each method's wall time summed fr
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -38,9 +39,10 @@ def main() -> None:
     task = pipeline.Ablation(scene="demo", config=args.config, set=" ".join(args.set), workdir=args.workdir)
     folder = task.folder.root
     RESULTS.mkdir(parents=True, exist_ok=True)
-    for ext in ("csv", "json"):
-        shutil.copy2(folder / f"ablation.{ext}", RESULTS / f"ablation.{ext}")
-    text = (f"# Ablation on the demo scene ({args.config})\n\n" + (folder / "ablation.md").read_text()
+    shutil.copy2(folder / "ablation.csv", RESULTS / "ablation.csv")
+    data = json.loads((folder / "ablation.json").read_text())
+    (RESULTS / "ablation.json").write_text(json.dumps({**stamp(), "config": args.config, "rows": data}, indent=1))
+    text = (f"# Ablation on the demo scene ({args.config})\n\n{stamp_line()}\n\n" + (folder / "ablation.md").read_text()
             + f"\nChamfer in normalised units (mug ~1 unit tall); F1 / precision / recall at 1% of the GT bbox "
               f"diagonal; PSNR of 3DGS renders (SDF renders for SDF-only and NeuSG) on the held-out views.\n"
               f"Wall time of this run: {elapsed / 60:.1f} min with {args.workers} workers on a shared 2-core CPU.\n")

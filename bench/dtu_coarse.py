@@ -35,6 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 sys.path.insert(0, str(ROOT))
 
+from run_info import stamp, stamp_line  # noqa: E402
+
 # CPU budget: a 40^3 grid, 2000 iterations of 1024 rays (~3 min per variant on one core), sharpness to Voxurf's 205
 # TV is tuned per grid: 1.0 at 40^3 (3.0: 19.39 dB), dtu.yaml's 3.0 at 96^3 (1.0 with 4000 iterations: 19.48 dB)
 CPU = ["coarse_sdf.resolution=40", "coarse_sdf.iterations=2000", "coarse_sdf.hull_resolution=96",
@@ -121,10 +123,12 @@ def write_report(rows: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     stored = RESULTS / "dtu_coarse.json"
     rows = {**(json.loads(stored.read_text()) if stored.is_file() else {}), **rows}
-    rows = {name: rows[name] for name in VARIANTS if name in rows}
-    stored.write_text(json.dumps(rows, indent=1))
+    rows = {name: rows[name] for name in VARIANTS if name in rows}  # (the stored "run" stamp is replaced)
+    stored.write_text(json.dumps({**rows, "run": stamp()}, indent=1))
     lines = [
         "# Coarse SDF on DTU scan24: 5 training views (25, 22, 28, 40, 44) at 1/4 resolution, 25 held-out views",
+        "",
+        stamp_line(),
         "",
         "`.venv/bin/python bench/dtu_coarse.py [--variants ...]` (CPU budget: " + ", ".join(CPU) + "; a variant's"
         " own overrides come after these)",

@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline.config import load_config, section  # noqa: E402
+from run_info import stamp, stamp_line  # noqa: E402
 from stages.evaluate.run import run_evaluate  # noqa: E402
 from stages.gaussians.sample import run_sample_points  # noqa: E402
 from stages.gaussians.train import run_train_gaussians  # noqa: E402
@@ -146,6 +147,8 @@ def write_report(rows: list[dict], times: dict[str, float], gs: dict, args, cfg:
     text = [
         "# NeuSG on the demo scene",
         "",
+        stamp_line(),
+        "",
         f"`.venv/bin/python bench/neusg.py --config {args.config}" + (f" --set '{args.set}'" if args.set else "") + "`",
         "",
         "Mesh metrics against the demo's ground-truth mesh (world units, lower is better except F1 / normal "
@@ -167,7 +170,7 @@ def write_report(rows: list[dict], times: dict[str, float], gs: dict, args, cfg:
                     f"({r['gaussian_seconds']:.0f} s of {r['seconds']:.0f} s). Target: <= {TARGET_NEUSG_S:.0f} s "
                     "per NeuSG run on 2 CPU cores.")  # fmt: skip
     (RESULTS / "neusg.md").write_text("\n".join(text) + "\n")
-    (RESULTS / "neusg.json").write_text(json.dumps({"rows": rows, "upstream_seconds": times,
+    (RESULTS / "neusg.json").write_text(json.dumps({**stamp(), "rows": rows, "upstream_seconds": times,
                                                      "neusg": cfg["neusg"], "fine_sdf": cfg["fine_sdf"]}, indent=1))
     print("\n".join(text))
 

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+
+from run_info import stamp, stamp_line  # noqa: E402
 RESULTS = ROOT / "bench" / "results"
 TARGET_CYCLE_S = 600.0
 TARGET_RERUN_S = 3.0
@@ -73,14 +75,14 @@ def main() -> None:
         f" {'met' if rerun < TARGET_RERUN_S else 'NOT met'})",
         f"- final metrics: Chamfer {summary['metrics']['chamfer']}, PSNR {summary['metrics']['psnr']}",
         "",
-        "Machine: shared 2-core CPU; numbers are single runs.",
+        "Machine: shared 2-core CPU; numbers are single runs. " + stamp_line(),
     ]
     text = "\n".join(lines) + "\n"
     print(text)
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = "pipeline" if args.cycles == 1 else f"pipeline_{args.cycles}cycles"
     (RESULTS / f"{stem}.md").write_text(text)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(summary, indent=1))
+    (RESULTS / f"{stem}.json").write_text(json.dumps({**stamp(), **summary}, indent=1))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 SHAPES = ROOT.parent / "shared" / "data" / "gt_shapes"
 sys.path.insert(0, str(ROOT))
+
+from run_info import stamp  # noqa: E402
 
 SCENES = ["demo", "cow", "fandisk", "rocker_arm", "homer"]
 # method -> (Evaluate method, cycle, extra overrides)
@@ -109,16 +110,6 @@ def picture(scene_task: Any, meshes: list[tuple[str, Path]], out: Path) -> None:
     image = cv2.cvtColor(np.concatenate(strips, 0), cv2.COLOR_RGB2BGR)
     if not cv2.imwrite(str(out), image, [cv2.IMWRITE_JPEG_QUALITY, 88]):
         raise OSError(f"{out}: could not write the picture")
-
-
-def commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()  # fmt: skip
-        return out.stdout.strip() + ("+dirty" if dirty else "")
-    except OSError:
-        return "unknown"
 
 
 def fmt(v: Any, digits: int = 4) -> str:
@@ -208,7 +199,7 @@ def main() -> None:
                           if "mesh" in t.upstream()]  # fmt: skip
                 picture(done[0][1].upstream()["scene"], meshes, args.results / "quality" / f"{name}_{views}.jpg")
 
-    meta = {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "config": args.config, "set": args.set,
+    meta = {**stamp(), "config": args.config, "set": args.set,
             "machine": "shared 2-core CPU", "wall_s": round(elapsed, 1)}  # fmt: skip
     path = args.results / "quality.json"
     old = json.loads(path.read_text()) if path.exists() else {"rows": []}

@@ -31,6 +31,7 @@ from stages.gaussians.raster_project import ALPHA_MAX, ALPHA_MIN, T_MIN, project
 from stages.gaussians.raster_tiles import PIX, TILE, bin_pairs, plan_chunks  # noqa: E402
 from stages.gaussians.rasterize import rasterize  # noqa: E402
 from stages.gaussians.sh import RGB2SH  # noqa: E402
+from run_info import stamp, stamp_line  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS = [(128, 5_000), (128, 20_000), (128, 50_000), (256, 5_000), (256, 20_000), (256, 50_000)]
@@ -187,6 +188,8 @@ def main() -> None:
     lines = [
         f"# Rasterizer benchmark ({dev}, torch {torch.__version__}, {platform.processor() or platform.machine()})",
         "",
+        stamp_line(),
+        "",
         "Forward + backward of rgb/alpha/depth/normal, float32, median of "
         f"{args.runs} runs after a warm-up (baseline: {max(1, args.runs // 2)}). Memory = peak RSS above the",
         "built scene (CPU, ru_maxrss in a fresh subprocess) or peak CUDA allocation delta.",
@@ -213,7 +216,7 @@ def main() -> None:
     RESULTS.mkdir(exist_ok=True)
     suffix = "" if args.device == "cpu" else f"_{args.device.replace(':', '')}"
     (RESULTS / f"rasterizer{suffix}.md").write_text(text)
-    (RESULTS / f"rasterizer{suffix}.json").write_text(json.dumps(dict(device=dev, runs=args.runs, rows=rows), indent=2))
+    (RESULTS / f"rasterizer{suffix}.json").write_text(json.dumps(dict(**stamp(), device=dev, runs=args.runs, rows=rows), indent=2))
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ from stages.sdf.color import ColorModel  # noqa: E402
 from stages.sdf.fine import initial_model as fine_initial_model  # noqa: E402
 from stages.sdf.rays import PixelPool  # noqa: E402
 from stages.sdf.train import Trainer  # noqa: E402
+from run_info import stamp, stamp_line  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -207,9 +208,11 @@ def subprocess_measure(args, kind: str, resolution: int, rays: int, work: Path) 
 
 def write_report(result: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "sdf.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / "sdf.json").write_text(json.dumps({**stamp(), **result}, indent=1))
     lines = [
         "# SDF stages benchmark",
+        "",
+        stamp_line(),
         "",
         f"Machine: {result['machine']}; torch {result['torch']}; device {result['device']}; threads {result['threads']}.",
         f"Command: `{result['command']}`",
