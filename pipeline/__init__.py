@@ -21,6 +21,7 @@ if isinstance(_paths, list) and _CFG not in _paths:
 elif _paths is None:
     luigi.configuration.add_config_path(_CFG)
 
+from pipeline import errors  # noqa: E402
 from pipeline.batch import Batch  # noqa: E402
 from pipeline.neusg import NeuSG  # noqa: E402
 from pipeline.tasks import (  # noqa: E402
@@ -40,6 +41,7 @@ from pipeline.tasks import (  # noqa: E402
 from pipeline.workflows import Ablation, Evaluate, GaussiansOnly, SDFOnly, SurfaceSplatCycle  # noqa: E402
 
 logger = logging.getLogger("pipeline")
+errors.install()  # bad input: one line on the console, exit code 2 (see pipeline/errors.py)
 
 __all__ = [
     "Ablation", "Batch", "CoarseSDF", "Evaluate", "ExpandPoses", "ExtractMesh", "FineSDF", "GaussianMesh",

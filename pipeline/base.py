@@ -16,7 +16,7 @@ from typing import Any, Mapping, Optional
 
 import luigi
 
-from pipeline import artifacts
+from pipeline import artifacts, errors
 from pipeline.config import load_config, section
 from pipeline.fingerprint import code_fingerprint
 from stages.common import InputError, ProgressFn
@@ -79,7 +79,26 @@ class StageTask(PipelineTask):
         return {}
 
     def requires(self) -> dict[str, "StageTask"]:
-        return self.upstream()
+        up = self.upstream()
+        self.check_inputs()  # Luigi asks the root task first: bad input stops the run before anything is scheduled
+        return up
+
+    def complete(self) -> bool:
+        with errors.reporting(self.workdir):  # a bad config or scene can already fail the signature
+            return super().complete()
+
+    def validate(self) -> None:
+        """Raise ``InputError`` / ``ConfigError`` for bad input this stage can see before anything runs (default: none)."""
+
+    def check_inputs(self) -> None:
+        """``validate()`` this stage and every stage upstream of it (each once per process)."""
+        if getattr(self, "_inputs_checked", False):
+            return
+        with errors.reporting(self.workdir):
+            self.validate()
+            for task in self.upstream().values():
+                task.check_inputs()
+        self._inputs_checked = True
 
     def inp(self, name: str) -> Path:
         """Folder of the upstream stage ``name``."""

@@ -16,9 +16,9 @@ import luigi
 from luigi.execution_summary import LuigiStatusCode
 
 import pipeline
+from pipeline import errors
 from pipeline.base import DEFAULT_WORKDIR, StageTask
-from pipeline.config import ConfigError, load_config
-from stages.common import InputError
+from pipeline.config import load_config
 
 logger = logging.getLogger("pipeline")
 
@@ -37,6 +37,7 @@ def _scheduler(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel Luigi workers")
     p.add_argument("--scheduler-host", default=None, help="central luigid host (default: local scheduler)")
     p.add_argument("--scheduler-port", type=int, default=8082, help="central luigid port")
+    p.add_argument("--verbose", action="store_true", help="also print the traceback of a bad input or config")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,28 +108,48 @@ def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
     else:
         env["local_scheduler"] = True
     result = luigi.build(tasks, detailed_summary=True, **env)  # Luigi logs its execution summary itself
+    if errors.reported():  # a bad input found while Luigi scheduled or ran a stage (printed as one line)
+        return 2
     return 1 if result.status in FAILED else 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    handler = logging.StreamHandler()
-    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
-    for name in ("pipeline", "stages"):  # Luigi configures its own 'luigi-interface' logger
-        logging.getLogger(name).addHandler(handler)
-        logging.getLogger(name).setLevel(logging.INFO)
+    """Exit codes: 0 done, 1 a stage failed, 2 bad input or config (one line on stderr, traceback in the log)."""
     args = build_parser().parse_args(argv)
+    errors.reset()
+    errors.set_verbose(bool(getattr(args, "verbose", False)))
+    log_file = errors.log_path(args.workdir)
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    console = logging.StreamHandler()
+    console.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    to_file = logging.FileHandler(log_file)
+    to_file.setFormatter(logging.Formatter("%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"))
+    handlers = [(name, h) for name in ("pipeline", "stages") for h in (console, to_file)] + [("luigi-interface", to_file)]
+    for name, h in handlers:  # Luigi configures its own console handler of 'luigi-interface'
+        logging.getLogger(name).addHandler(h)
+        logging.getLogger(name).setLevel(logging.INFO)
     try:
-        if args.command == "batch":
-            task = pipeline.Batch(scenes_file=args.scenes_file, workdir=args.workdir)
-            return run_tasks([task], args)
-        task = make_task(args.task if args.command == "run" else args.task, args)
-        if args.command == "status":
-            print_status(task)
-            return 0
-        code = run_tasks([task], args)
-    except (ConfigError, InputError) as e:
-        print(f"surfacesplat: error: {e}", file=sys.stderr)
+        return _main(args)
+    except errors.BAD_INPUT as e:
+        errors.report(e, args.workdir)
         return 2
+    finally:
+        for name, h in handlers:
+            logging.getLogger(name).removeHandler(h)
+        to_file.close()
+
+
+def _main(args: argparse.Namespace) -> int:
+    if args.command == "batch":
+        task = pipeline.Batch(scenes_file=args.scenes_file, workdir=args.workdir)
+        return run_tasks([task], args)
+    task = make_task(args.task, args)
+    if isinstance(task, StageTask):
+        task.check_inputs()  # config, scene and view selection: one line and exit 2 before Luigi starts
+    if args.command == "status":
+        print_status(task)
+        return 0
+    code = run_tasks([task], args)
     if code == 0 and isinstance(task, pipeline.SurfaceSplatCycle):
         report = Path(task.result_dir) / "report" / "index.html"
         print(f"\nResult: {task.result_dir}\nReport: {report.resolve()}")

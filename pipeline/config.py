@@ -1,7 +1,9 @@
 """Configuration: one YAML tree = configs/default.yaml <- --config FILE(s) <- --set key.path=value overrides.
 
-Every key must exist in ``default.yaml``; an unknown key is an error naming the closest valid key. Each stage reads
-its own section(s) as a typed dataclass (see ``SECTIONS``), so a stage's signature covers exactly what it depends on.
+Every key must exist in ``default.yaml``; an unknown key is an error naming the closest valid key, and every value
+must have its field's type and range (``pipeline.schema``), checked per file / override so the error names it. Each
+stage reads its own section(s) as a typed dataclass (see ``SECTIONS``), so a stage's signature covers exactly what it
+depends on.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from typing import Any, Iterable, Mapping, Optional
 
 import yaml
 
+from pipeline.schema import check_tree
 from stages.common import config_from_dict
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -80,6 +83,12 @@ def _check_known(tree: Mapping[str, Any], defaults: Mapping[str, Any], origin: s
         raise ConfigError(f"{origin}: unknown config key '{key}'{hint}")
 
 
+def _check_values(tree: Mapping[str, Any], origin: str) -> None:
+    """Types (from the section dataclasses), enumerations and ranges of the values a file or override sets."""
+    for key, problem in check_tree(tree, SECTIONS):
+        raise ConfigError(f"{origin}: '{key}' {problem}")
+
+
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     for k, v in over.items():
         if isinstance(v, Mapping) and isinstance(base.get(k), dict):
@@ -116,6 +125,7 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
             path = CONFIG_DIR / f
         data = _read_yaml(path)
         _check_known(data, defaults, str(path))
+        _check_values(data, str(path))
         _merge(cfg, data)
     for key, value in parse_overrides(overrides):
         tree: dict[str, Any] = {}
@@ -125,6 +135,7 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
             node = node.setdefault(p, {})
         node[parts[-1]] = value
         _check_known(tree, defaults, f"--set {key}")
+        _check_values(tree, "--set")
         _merge(cfg, tree)
     return cfg
 

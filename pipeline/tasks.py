@@ -33,10 +33,34 @@ class PrepareScene(StageTask):
     def _source(self) -> str:
         return self.scene if self.is_builtin_scene else str(Path(self.scene).resolve())
 
-    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        from stages.scene.prepare import run_prepare_scene
+    def validate(self) -> None:
+        """Load, check and decode the source now (kept for ``compute``), unless the scene is prepared already."""
+        if not self.folder.is_complete():
+            self.loaded()
 
-        return run_prepare_scene(self._source, self.typed("scene"), self.typed("demo"), out_dir, progress)
+    def loaded(self) -> Any:
+        """The source loaded and checked in memory (``stages.scene.prepare.LoadedScene``), once per process."""
+        from stages.scene.prepare import load_scene
+
+        if self.signature not in _LOADED:
+            _LOADED[self.signature] = load_scene(self._source, self.typed("scene"), self.typed("demo"))
+        return _LOADED[self.signature]
+
+    def n_test(self) -> int:
+        """Held-out views of the prepared scene (from its manifest when prepared, else from the loaded source)."""
+        if self.folder.is_complete():
+            return int(self.figures().get("n_test", 0))
+        return len(self.loaded().test)
+
+    def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
+        from stages.scene.prepare import write_prepared
+
+        loaded = self.loaded()
+        _LOADED.pop(self.signature, None)
+        return write_prepared(loaded, self.typed("scene"), self._source, out_dir, progress)
+
+
+_LOADED: dict[str, Any] = {}  # PrepareScene signature -> LoadedScene, from validate() at scheduling to compute()
 
 
 class SceneStage(StageTask):

@@ -10,6 +10,7 @@ from typing import Any, Optional
 import luigi
 
 from pipeline.base import StageTask
+from pipeline.config import ConfigError
 from pipeline.tasks import (
     CoarseSDF,
     FineSDF,
@@ -19,7 +20,7 @@ from pipeline.tasks import (
     TrainGaussians,
     VisualHull,
 )
-from stages.common import ProgressFn
+from stages.common import InputError, ProgressFn
 
 # method name -> (stage producing mesh.ply or None, stage producing renders/test/ or None)
 METHODS = ("surfacesplat", "sdf_only", "gaussians_only", "gaussians", "coarse_sdf", "neusg", "visual_hull")
@@ -53,6 +54,13 @@ class Evaluate(SceneStage):
 
         task = self.clone(NeuSG)
         return task, task
+
+    def validate(self) -> None:
+        scene = self.upstream()["scene"]
+        if self.sources()[1] is not None and scene.n_test() == 0:  # type: ignore[attr-defined]
+            raise InputError(scene.scene if scene.is_builtin_scene else Path(scene.scene).resolve(),
+                             f"no held-out view to evaluate the {self.method} renders on: hold views out with "
+                             "scene.test_views or scene.n_train (or use a format with a test split)")
 
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
@@ -149,6 +157,10 @@ class SurfaceSplatCycle(_Published):
     @property
     def n_cycles(self) -> int:
         return int(self.cycles if self.cycles is not None else self.typed("cycle").cycles)
+
+    def validate(self) -> None:
+        if self.n_cycles < 1:
+            raise ConfigError(f"--cycles: must be >= 1, got {self.n_cycles}")
 
     def upstream(self) -> dict[str, StageTask]:
         up: dict[str, StageTask] = {"scene": self.clone(PrepareScene)}

@@ -1,4 +1,4 @@
-"""Small utilities shared by every stage: progress reporting, devices, input errors."""
+"""Small utilities shared by every stage: progress reporting, devices, input and write errors, image writing."""
 from __future__ import annotations
 
 import sys
@@ -27,6 +27,26 @@ class InputError(ValueError):
         self.path = str(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+
+class WriteError(OSError):
+    """A file could not be written (disk full, read-only folder, ...): the message names the file."""
+
+    def __init__(self, path: Any, problem: str = "could not be written (disk full or read-only?)"):
+        self.path = str(path)
+        super().__init__(f"{self.path}: {problem}")
+
+
+def write_image(path: Any, image: Any) -> None:
+    """``cv2.imwrite`` that raises ``WriteError`` naming the file when OpenCV could not write it."""
+    import cv2
+
+    try:
+        ok = cv2.imwrite(str(path), image)
+    except cv2.error as e:
+        raise WriteError(path, f"could not be written ({' '.join(str(e).split())})") from e
+    if not ok:
+        raise WriteError(path)
 
 
 def track(

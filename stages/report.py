@@ -23,7 +23,7 @@ import open3d as o3d
 import trimesh
 
 from stages import logger
-from stages.common import ProgressFn, no_progress
+from stages.common import ProgressFn, no_progress, write_image
 from stages.poses import average_up, look_at
 from stages.scene.model import Scene, View
 
@@ -272,7 +272,7 @@ def curves_section(entries: list[ReportEntry], missing: list[str]) -> tuple[str,
 def write_png(path: Path, rgb: np.ndarray) -> None:
     """Write [H, W, 3] uint8 RGB."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 def thumbnail(src: Path, dst: Path, size: int = THUMBNAIL) -> bool:
@@ -284,7 +284,8 @@ def thumbnail(src: Path, dst: Path, size: int = THUMBNAIL) -> bool:
     if scale < 1:
         img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    return bool(cv2.imwrite(str(dst), img))
+    write_image(dst, img)
+    return True
 
 
 def preview_cameras(scene: Scene, box: np.ndarray, size: int = PREVIEW) -> list[View]:

@@ -3,12 +3,16 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import typing
 from pathlib import Path
 
 import pytest
 import yaml
 
-from pipeline.config import CONFIG_DIR, DEFAULT_CONFIG, SECTIONS, ConfigError, load_config, parse_overrides, section
+from pipeline.config import (
+    CONFIG_DIR, DEFAULT_CONFIG, SECTIONS, ConfigError, load_config, parse_overrides, section, section_class,
+)
+from pipeline.schema import field_types
 
 
 def test_override_and_files_merge() -> None:
@@ -20,8 +24,8 @@ def test_override_and_files_merge() -> None:
 def test_exponent_without_dot_is_a_number() -> None:
     cfg = load_config("", "coarse_sdf.lr_sdf=1e-3")  # YAML 1.1 reads this as the string "1e-3"
     assert section(cfg, "coarse_sdf").lr_sdf == 1e-3
-    with pytest.raises(ConfigError, match="lr_sdf: expected a number, got 'fast'"):
-        section(load_config("", "coarse_sdf.lr_sdf=fast"), "coarse_sdf")
+    with pytest.raises(ConfigError, match="'coarse_sdf.lr_sdf' expected a number, got 'fast'"):
+        load_config("", "coarse_sdf.lr_sdf=fast")
 
 
 def test_unknown_key_names_closest() -> None:
@@ -60,3 +64,9 @@ def test_every_preset_loads(preset: str) -> None:
     cfg = load_config(preset)
     for name in SECTIONS:
         section(cfg, name)
+
+
+@pytest.mark.parametrize("name", sorted(SECTIONS))
+def test_schema_types_are_the_dataclass_type_hints(name: str) -> None:
+    """The types read from the dataclass source (no import) are what the imported dataclass declares."""
+    assert field_types(SECTIONS[name]) == typing.get_type_hints(section_class(name))

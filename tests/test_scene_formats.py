@@ -233,10 +233,13 @@ def test_blender_conventions_independent_of_writers(tmp_path: Path) -> None:
     src = tmp_path / "src"
     (src / "train").mkdir(parents=True)
     w, h = 40, 30
-    cv2.imwrite(str(src / "train" / "r_0.png"), np.zeros((h, w, 4), np.uint8))
-    (src / "transforms_train.json").write_text(json.dumps({
-        "camera_angle_x": 2 * np.arctan(0.5), "frames": [{"file_path": "./train/r_0", "transform_matrix": np.eye(4).tolist()}],
-    }))
+    second = np.eye(4)
+    second[0, 3] = 0.5  # a second view (two training views are the minimum), beside the first
+    frames = []
+    for i, pose in enumerate((np.eye(4), second)):
+        cv2.imwrite(str(src / "train" / f"r_{i}.png"), np.zeros((h, w, 4), np.uint8))
+        frames.append({"file_path": f"./train/r_{i}", "transform_matrix": pose.tolist()})
+    (src / "transforms_train.json").write_text(json.dumps({"camera_angle_x": 2 * np.arctan(0.5), "frames": frames}))
     scene = prepare(src, tmp_path / "out", background="none")
     view = scene.views[0]
     assert np.allclose(view.K, [[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -16,4 +17,4 @@ class EvaluateConfig:
     thresholds_rel: tuple[float, ...] = (0.005, 0.01, 0.02)  # F-score thresholds as fractions of the GT bbox diagonal
     thresholds_abs: tuple[float, ...] = ()  # extra F-score thresholds in world units (MobileBrick: 0.0025, 0.005 m)
     lpips: bool = True  # compute LPIPS when the `lpips` package (and its weights) is available
-    lpips_net: str = "alex"  # LPIPS backbone: alex | vgg | squeeze
+    lpips_net: Literal["alex", "vgg", "squeeze"] = "alex"  # LPIPS backbone: alex | vgg | squeeze

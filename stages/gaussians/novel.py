@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress, track
+from stages.common import InputError, ProgressFn, no_progress, track, write_image
 from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.model import GaussianModel
 from stages.gaussians.ply import read_ply
@@ -129,13 +129,13 @@ def write_rgb(path: Path, rgb: np.ndarray) -> None:
     """Write [H, W, 3] float RGB in [0, 1] as an 8-bit PNG."""
     path.parent.mkdir(parents=True, exist_ok=True)
     img = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
-    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
 def write_gray(path: Path, values: np.ndarray) -> None:
     """Write [H, W] float values in [0, 1] as an 8-bit grey PNG."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
+    write_image(path, (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
 
 
 def run_render_novel_views(

@@ -23,7 +23,7 @@ from types import ModuleType
 
 from stages.common import InputError
 from stages.scene.formats import blender, colmap, dtu, ingp
-from stages.scene.source import SourceScene
+from stages.scene.source import SourceScene, check_views
 
 # Detection order matters: a Blender folder may also hold a transforms.json.
 FORMATS: dict[str, ModuleType] = {"dtu": dtu, "blender": blender, "ingp": ingp, "colmap": colmap}
@@ -57,4 +57,5 @@ def load_source(folder: Path, fmt: str = "auto") -> SourceScene:
     scene = FORMATS[fmt].load(folder)
     if not scene.views:
         raise InputError(folder, "the scene has no views")
+    check_views(scene)
     return scene

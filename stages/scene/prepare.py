@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from stages import logger
-from stages.common import InputError, ProgressFn, config_to_dict, no_progress, track
+from stages.common import InputError, ProgressFn, config_to_dict, no_progress, track, write_image
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import DEMO_VERSION, make_demo_scene
 from stages.scene.loaders import load_source
@@ -33,6 +33,7 @@ DEMO = "demo"
 CAMERA_SUFFIXES = {".npz", ".json", ".txt", ".bin"}  # hashed in full by the fingerprint (when under 64 MiB)
 SLICE = 16384  # bytes hashed at the start, middle and end of every other file
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
+MIN_TRAIN = 2  # training views a reconstruction needs
 
 
 @dataclass
@@ -106,6 +107,9 @@ def select_views(src: SourceScene, cfg: SceneConfig) -> tuple[list[int], list[in
         train = candidates if cfg.n_train is None else evenly(candidates, cfg.n_train, "n_train", where)
     if not train:
         raise InputError(where, "empty training view selection (check scene.train_views / scene.n_train)")
+    if len(train) < MIN_TRAIN:
+        raise InputError(where, f"{len(train)} training view selected; at least {MIN_TRAIN} are needed "
+                                "(check scene.train_views / scene.n_train)")
     if test is None:
         pool = [i for i, v in enumerate(src.views) if v.split == "test"] if src.has_split else range(n)
         test = [i for i in pool if i not in train]
@@ -223,11 +227,11 @@ def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View
     """Write one decoded view into the canonical layout and return its ``View``."""
     name = d.source.name
     image = out_dir / "images" / f"{name}.png"
-    cv2.imwrite(str(image), cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR))
+    write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR))
     mask = normal = None
     if d.mask is not None:
         mask = out_dir / "masks" / f"{name}.png"
-        cv2.imwrite(str(mask), d.mask)
+        write_image(mask, d.mask)
     if d.normal is not None:
         normal = out_dir / "normals" / f"{name}.npy"
         np.save(normal, d.normal)
@@ -235,6 +239,92 @@ def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View
         name=name, K=d.K, c2w=c2w_to_normalised(d.source.c2w, T), width=d.rgb.shape[1], height=d.rgb.shape[0],
         image=image, mask=mask, normal=normal, split=split,  # type: ignore[arg-type]
     )
+
+
+@dataclass
+class LoadedScene:
+    """A source loaded, checked, selected and decoded in memory: everything before the first file is written."""
+
+    src: SourceScene  # the parsed source
+    train: list[DecodedView]  # decoded training views, in selection order
+    test: list[DecodedView]  # decoded held-out views
+    to_world: np.ndarray  # [4, 4] normalised -> source world similarity
+    bbox: np.ndarray  # [2, 3] object bounds in normalised coordinates
+    normalisation: str  # how the unit sphere was found (see ``normalisation``)
+    seconds: float  # wall time of loading
+
+
+def load_scene(
+    source: str | Path, cfg: SceneConfig, demo_cfg: DemoSceneConfig, progress: ProgressFn = no_progress
+) -> LoadedScene:
+    """Load, validate, select, decode and normalise a source (``"demo"`` or a folder); writes nothing.
+
+    Raises:
+        InputError: bad source (missing / corrupt files, bad cameras, bad selection, non-finite bounds).
+    """
+    t0 = time.time()
+    if cfg.downscale < 1:
+        raise InputError(source, f"scene.downscale must be a positive integer, got {cfg.downscale}")
+    progress(0.0, "loading source")
+    if str(source) == DEMO:
+        if cfg.format != "auto":
+            raise InputError(DEMO, f"scene.format={cfg.format} but the built-in demo scene is generated: use auto")
+        src = make_demo_scene(demo_cfg)
+    else:
+        src = load_source(Path(source), cfg.format)
+    train_idx, test_idx = select_views(src, cfg)
+    chosen = train_idx + test_idx
+    decoded = [
+        decode_view(src, src.views[i], cfg)
+        for i in track(chosen, total=len(chosen), desc="decode views", progress=lambda f, m: progress(0.8 * f, m))
+    ]
+    train, test = decoded[: len(train_idx)], decoded[len(train_idx):]
+    T, bbox, method = normalisation(src, train, cfg.bbox_padding)
+    if not (np.isfinite(T).all() and np.isfinite(bbox).all() and np.all(bbox[1] > bbox[0])):
+        raise InputError(src.root, f"non-finite or empty object bounds ({method}): check the cameras and bounds")
+    return LoadedScene(src=src, train=train, test=test, to_world=T, bbox=bbox, normalisation=method,
+                       seconds=time.time() - t0)
+
+
+def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, out_dir: Path,
+                   progress: ProgressFn = no_progress) -> PrepareResult:
+    """Write a loaded scene into ``out_dir`` in the canonical layout (``scene.json``, ``images/``, ...)."""
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    src, T, bbox, method = loaded.src, loaded.to_world, loaded.bbox, loaded.normalisation
+    decoded = loaded.train + loaded.test
+    splits = ["train"] * len(loaded.train) + ["test"] * len(loaded.test)
+    progress(0.85, "writing scene")
+    for sub, needed in (("images", True), ("masks", any(d.mask is not None for d in decoded)),
+                        ("normals", any(d.normal is not None for d in decoded))):
+        if needed:
+            (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    views = [write_view(d, split, T, out_dir) for d, split in zip(decoded, splits)]
+    gt_mesh = None
+    if src.gt_mesh is not None:
+        mesh = src.gt_mesh.copy()
+        mesh.vertices = transform_points(np.linalg.inv(T), np.asarray(mesh.vertices))
+        gt_mesh = out_dir / "gt_mesh.ply"
+        mesh.export(gt_mesh)
+    scene = Scene(
+        name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
+        background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
+        gt_mesh=gt_mesh, source=str(source), format=src.format,
+    )
+    scene.save()
+    progress(1.0, "scene prepared")
+    first = views[0]
+    n_train = len(loaded.train)
+    result = PrepareResult(
+        name=src.name, format=src.format, n_train=n_train, n_test=len(loaded.test), width=first.width,
+        height=first.height, train_names=[v.name for v in views[:n_train]],
+        has_masks=all(d.mask is not None for d in decoded), has_normals=all(d.normal is not None for d in decoded),
+        has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
+        seconds=round(loaded.seconds + time.time() - t0, 3),
+    )
+    logger.info("prepared %s (%s): %d train / %d test views, %dx%d, %s normalisation, %.1f s", result.name,
+                result.format, result.n_train, result.n_test, result.width, result.height, method, result.seconds)
+    return result
 
 
 def run_prepare_scene(
@@ -260,49 +350,7 @@ def run_prepare_scene(
     Raises:
         InputError: bad source (missing / corrupt files, bad cameras, bad selection); nothing is written then.
     """
-    t0 = time.time()
-    out_dir = Path(out_dir)
-    if cfg.downscale < 1:
-        raise InputError(source, f"scene.downscale must be a positive integer, got {cfg.downscale}")
-    progress(0.0, "loading source")
-    src = make_demo_scene(demo_cfg) if str(source) == DEMO else load_source(Path(source), cfg.format)
-    train_idx, test_idx = select_views(src, cfg)
-    chosen = [(i, "train") for i in train_idx] + [(i, "test") for i in test_idx]
-    decoded = [
-        decode_view(src, src.views[i], cfg)
-        for i, _ in track(chosen, total=len(chosen), desc="decode views", progress=lambda f, m: progress(0.8 * f, m))
-    ]
-    T, bbox, method = normalisation(src, decoded[: len(train_idx)], cfg.bbox_padding)
-    progress(0.85, "writing scene")
-    for sub, needed in (("images", True), ("masks", any(d.mask is not None for d in decoded)),
-                        ("normals", any(d.normal is not None for d in decoded))):
-        if needed:
-            (out_dir / sub).mkdir(parents=True, exist_ok=True)
-    views = [write_view(d, split, T, out_dir) for d, (_, split) in zip(decoded, chosen)]
-    gt_mesh = None
-    if src.gt_mesh is not None:
-        mesh = src.gt_mesh.copy()
-        mesh.vertices = transform_points(np.linalg.inv(T), np.asarray(mesh.vertices))
-        gt_mesh = out_dir / "gt_mesh.ply"
-        mesh.export(gt_mesh)
-    scene = Scene(
-        name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
-        background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
-        gt_mesh=gt_mesh, source=str(source), format=src.format,
-    )
-    scene.save()
-    progress(1.0, "scene prepared")
-    first = views[0]
-    result = PrepareResult(
-        name=src.name, format=src.format, n_train=len(train_idx), n_test=len(test_idx), width=first.width,
-        height=first.height, train_names=[v.name for v in views[: len(train_idx)]],
-        has_masks=all(d.mask is not None for d in decoded), has_normals=all(d.normal is not None for d in decoded),
-        has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
-        seconds=round(time.time() - t0, 3),
-    )
-    logger.info("prepared %s (%s): %d train / %d test views, %dx%d, %s normalisation, %.1f s", result.name,
-                result.format, result.n_train, result.n_test, result.width, result.height, method, result.seconds)
-    return result
+    return write_prepared(load_scene(source, cfg, demo_cfg, progress), cfg, source, out_dir, progress)
 
 
 # -- fingerprint --------------------------------------------------------------------------------------------------

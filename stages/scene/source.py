@@ -145,11 +145,15 @@ def find_mask(root: Path, image: Path) -> Optional[Path]:
     return None
 
 
+FOV_RANGE = (1.0, 170.0)  # degrees: a plausible pinhole field of view (outside it the focal length is wrong)
+
+
 def check_camera(view: SourceView, tol: float = 1e-3) -> SourceView:
     """Validate a view's camera and snap its rotation to the nearest exact rotation.
 
     Raises:
-        InputError: non-finite K or pose, non-positive focal length, or a rotation that is not orthonormal with det 1.
+        InputError: non-finite K or pose, non-positive focal length, a field of view outside ``FOV_RANGE``, or a
+            rotation that is not orthonormal with det 1.
     """
     where = view.camera_file or view.name
     K, c2w = np.asarray(view.K, np.float64), np.asarray(view.c2w, np.float64)
@@ -159,6 +163,11 @@ def check_camera(view: SourceView, tol: float = 1e-3) -> SourceView:
         raise InputError(where, f"view {view.name}: non-finite camera (NaN or inf in K or pose)")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(where, f"view {view.name}: focal length must be positive, got {K[0, 0]:g}, {K[1, 1]:g}")
+    for axis, focal, size in (("horizontal", K[0, 0], view.width), ("vertical", K[1, 1], view.height)):
+        fov = float(np.degrees(2.0 * np.arctan2(0.5 * size, focal)))
+        if not FOV_RANGE[0] <= fov <= FOV_RANGE[1]:
+            raise InputError(where, f"view {view.name}: {axis} field of view {fov:.3g} degrees (focal {focal:g} px for "
+                                    f"{size} px) is outside {FOV_RANGE[0]:g}..{FOV_RANGE[1]:g} degrees")
     R = c2w[:3, :3]
     ortho_err = float(np.abs(R.T @ R - np.eye(3)).max())
     det = float(np.linalg.det(R))
@@ -172,6 +181,27 @@ def check_camera(view: SourceView, tol: float = 1e-3) -> SourceView:
     c2w[3] = [0, 0, 0, 1]
     view.K, view.c2w = K, c2w
     return view
+
+
+def check_views(scene: SourceScene) -> None:
+    """Every view has its own image file and a unique name.
+
+    Raises:
+        InputError: two views read the same image file, or share a name (the prepared file stem).
+    """
+    first: dict[object, SourceView] = {}
+    for v in scene.views:
+        if isinstance(v.image, Path):
+            key = v.image.resolve()
+            if key in first:
+                raise InputError(v.camera_file or scene.root,
+                                 f"views {first[key].name} and {v.name} use the same image file {v.image}")
+            first[key] = v
+    names: dict[str, SourceView] = {}
+    for v in scene.views:
+        if v.name in names:
+            raise InputError(v.camera_file or scene.root, f"two views are named {v.name!r} (image stems must be unique)")
+        names[v.name] = v
 
 
 def pinhole_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

@@ -18,6 +18,7 @@ import pycolmap
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from stages.common import write_image
 from stages.scene.model import Scene, View
 from stages.scene.normalize import c2w_to_world, transform_points
 from stages.scene.source import GL_TO_CV
@@ -40,7 +41,7 @@ def _write_rgb(view: View, path: Path, with_alpha: bool) -> None:
         return
     bgr = cv2.imread(str(view.image), cv2.IMREAD_COLOR)
     alpha = cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
-    cv2.imwrite(str(path), np.dstack([bgr, alpha]))
+    write_image(path, np.dstack([bgr, alpha]))
 
 
 def _write_extras(scene: Scene, view: View, folder: Path, normal_rel: Path, mask_path: Optional[Path]) -> None:
@@ -82,7 +83,7 @@ def write_dtu(scene: Scene, folder: Path) -> Path:
         mask = view.load_mask()
         if mask is not None:
             (folder / "mask").mkdir(exist_ok=True)
-            cv2.imwrite(str(folder / "mask" / f"{name}.png"), np.repeat(mask[..., None].astype(np.uint8) * 255, 3, 2))
+            write_image(folder / "mask" / f"{name}.png", np.repeat(mask[..., None].astype(np.uint8) * 255, 3, 2))
         _write_extras(scene, view, folder, Path(f"{name}.npy"), None)
     np.savez(folder / "cameras_sphere.npz", **cams)
     _write_gt_mesh(scene, folder)

@@ -15,7 +15,7 @@ from typing import Any, Optional
 import h5py
 import numpy as np
 
-from stages.common import InputError
+from stages.common import InputError, WriteError
 from stages.sdf.grid import GridGeometry
 
 
@@ -37,7 +37,19 @@ class SDFVolume:
 
 
 def write_sdf_h5(path: Path, vol: SDFVolume, stage: str, config: dict[str, Any]) -> None:
-    """Write ``vol`` to ``path`` (``stage`` and ``config`` go into attributes)."""
+    """Write ``vol`` to ``path`` (``stage`` and ``config`` go into attributes).
+
+    Raises:
+        WriteError: HDF5 could not write the file (disk full, read-only); no partial file is left behind.
+    """
+    try:
+        _write_h5(path, vol, stage, config)
+    except (OSError, RuntimeError) as e:
+        Path(path).unlink(missing_ok=True)
+        raise WriteError(path, f"could not be written ({' '.join(str(e).split())})") from e
+
+
+def _write_h5(path: Path, vol: SDFVolume, stage: str, config: dict[str, Any]) -> None:
     with h5py.File(path, "w") as f:
         f.create_dataset("sdf", data=vol.sdf.astype(np.float32), compression="gzip", compression_opts=1)
         if vol.features is not None:

@@ -10,6 +10,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from stages.common import write_image
 from stages.scene.model import Scene, View
 
 
@@ -90,8 +91,8 @@ def write_sphere_scene(
         view.image = root / "images" / f"{name}.png"
         view.mask = root / "masks" / f"{name}.png"
         view.split = "test" if is_test else split
-        cv2.imwrite(str(view.image), cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(view.mask), hit.astype(np.uint8) * 255)
+        write_image(view.image, cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        write_image(view.mask, hit.astype(np.uint8) * 255)
         if with_normals:
             n = np.zeros((resolution, resolution, 3), np.float32)
             nw = (p[hit] - c) / radius

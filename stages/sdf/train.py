@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from stages import logger
-from stages.common import ProgressFn, config_to_dict, track
+from stages.common import ProgressFn, config_to_dict, track, write_image
 from stages.scene.model import View
 from stages.sdf import grid as G
 from stages.sdf.config import SDFTrainConfig
@@ -377,7 +377,7 @@ def render_test_views(
             cfg.render_chunk, cfg.gradient,
         )  # fmt: skip
         rgb = out["rgb"]
-        cv2.imwrite(str(folder / f"{v.name}.png"), cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        write_image(folder / f"{v.name}.png", cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
         if v.image.exists():
             mse = float(np.mean((rgb - v.load_rgb()) ** 2))
             psnrs.append(-10 * math.log10(max(mse, 1e-10)))

@@ -33,13 +33,18 @@ def load(folder: Path) -> SourceScene:
         if not path.is_file():
             continue
         data = read_json(path)
-        if "camera_angle_x" not in data:
-            raise InputError(path, "missing camera_angle_x")
+        try:
+            angle_x = float(data["camera_angle_x"])
+            angle_y = float(data["camera_angle_y"]) if "camera_angle_y" in data else None
+        except KeyError:
+            raise InputError(path, "missing camera_angle_x") from None
+        except (TypeError, ValueError):
+            raise InputError(path, "camera_angle_x / camera_angle_y must be numbers (radians)") from None
         for frame in data["frames"]:
             img = frame_image(folder, frame, path)
             w, h = image_size(img)
-            fx = 0.5 * w / math.tan(0.5 * float(data["camera_angle_x"]))
-            fy = 0.5 * h / math.tan(0.5 * float(data["camera_angle_y"])) if "camera_angle_y" in data else fx
+            fx = 0.5 * w / math.tan(0.5 * angle_x)
+            fy = 0.5 * h / math.tan(0.5 * angle_y) if angle_y is not None else fx
             view = SourceView(
                 name=img.stem, K=pinhole_K(fx, fy, 0.5 * w, 0.5 * h), c2w=frame_c2w(frame, path), width=w, height=h,
                 image=img, normal=find_normal(folder, img.relative_to(folder.resolve())), split=split,

@@ -81,9 +81,6 @@ def load(folder: Path) -> SourceScene:
         views.append(check_camera(view))
     if not views:
         raise InputError(model_dir, "the COLMAP model has no registered images")
-    names = [v.name for v in views]
-    if len(set(names)) != len(names):
-        raise InputError(model_dir, "image stems must be unique")
     points = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
     return SourceScene(
         name=folder.name, format="colmap", root=str(folder), views=views, points=points if len(points) else None,

@@ -35,6 +35,13 @@ def detect(folder: Path) -> bool:
 
 def intrinsics(meta: dict[str, Any], w: int, h: int, where: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """K [3, 3] and OpenCV distortion (or None) from merged top-level / frame keys."""
+    try:
+        return _intrinsics(meta, w, h, where)
+    except (TypeError, ValueError) as e:
+        raise InputError(where, f"malformed intrinsics ({e})") from None
+
+
+def _intrinsics(meta: dict[str, Any], w: int, h: int, where: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
     if meta.get("is_fisheye") or "FISHEYE" in str(meta.get("camera_model", "")).upper():
         raise InputError(where, "fisheye cameras are not supported; undistort the images first")
     if "fl_x" in meta:
@@ -58,8 +65,15 @@ def object_bounds(data: dict[str, Any], where: Path) -> Optional[np.ndarray]:
             raise InputError(where, f"'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {data['aabb']}")
         return b
     if "scale" in data or "offset" in data:
-        scale = float(data.get("scale", 0.33))
-        offset = np.broadcast_to(np.asarray(data.get("offset", 0.5), np.float64), (3,))
+        try:
+            scale = float(data.get("scale", 0.33))
+            offset = np.broadcast_to(np.asarray(data.get("offset", 0.5), np.float64), (3,))
+        except (TypeError, ValueError) as e:
+            raise InputError(where, f"'scale' must be a number and 'offset' a number or [x, y, z] ({e})") from None
+        if not (math.isfinite(scale) and scale > 0):
+            raise InputError(where, f"'scale' must be a positive number, got {data.get('scale')}")
+        if not np.isfinite(offset).all():
+            raise InputError(where, f"'offset' must be finite, got {data.get('offset')}")
         return np.stack([(0.0 - offset) / scale, (1.0 - offset) / scale])
     return None
 
@@ -73,7 +87,7 @@ def load(folder: Path) -> SourceScene:
         img = frame_image(folder, frame, path)
         meta = {**top, **frame}
         w, h = image_size(img)
-        if ("w" in meta and int(meta["w"]) != w) or ("h" in meta and int(meta["h"]) != h):
+        if ("w" in meta and meta["w"] != w) or ("h" in meta and meta["h"] != h):
             raise InputError(img, f"image is {w}x{h} but {CAMERA_FILE} says {meta.get('w')}x{meta.get('h')}")
         K, dist = intrinsics(meta, w, h, path)
         view = SourceView(
@@ -81,9 +95,6 @@ def load(folder: Path) -> SourceScene:
             mask=find_mask(folder, img), normal=find_normal(folder, Path(img.name)), dist=dist, camera_file=path,
         )
         views.append(check_camera(view))
-    names = [v.name for v in views]
-    if len(set(names)) != len(names):
-        raise InputError(path, "image stems must be unique")
     return SourceScene(
         name=folder.name, format="ingp", root=str(folder), views=views, bounds=object_bounds(data, path),
         gt_mesh=load_gt_mesh(folder),

@@ -21,13 +21,15 @@ def read_json(path: Path) -> dict[str, Any]:
         raise InputError(path, f"unreadable JSON ({type(e).__name__}: {e})") from e
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise InputError(path, "expected an object with a 'frames' list")
+    if not all(isinstance(f, dict) for f in data["frames"]):
+        raise InputError(path, "every entry of 'frames' must be an object")
     return data
 
 
 def frame_image(root: Path, frame: dict[str, Any], where: Path) -> Path:
     """Image file of a frame; NeRF files often omit the extension (``./train/r_0``)."""
-    if "file_path" not in frame:
-        raise InputError(where, "frame without 'file_path'")
+    if not isinstance(frame.get("file_path"), str):
+        raise InputError(where, "frame without a 'file_path' string")
     path = (root / frame["file_path"]).resolve()
     if path.is_file():
         return path
