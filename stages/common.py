@@ -70,16 +70,18 @@ def track(
     # In a log file (no TTY) a bar line every second would flood it: update every 30 s there.
     interval = 1.0 if sys.stderr.isatty() else 30.0
     bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=interval)
-    for i, item in enumerate(bar):
-        yield item
-        if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
-            msg = f"{desc} {i + 1}/{total}"
-            if postfix is not None:
-                extra = postfix()
-                msg += f" {extra}"
-                bar.set_postfix_str(extra, refresh=False)
-            progress((i + 1) / max(total, 1), msg)
-    bar.close()
+    try:
+        for i, item in enumerate(bar):
+            yield item
+            if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
+                msg = f"{desc} {i + 1}/{total}"
+                if postfix is not None:
+                    extra = postfix()
+                    msg += f" {extra}"
+                    bar.set_postfix_str(extra, refresh=False)
+                progress((i + 1) / max(total, 1), msg)
+    finally:  # also when the loop stops on an error: clear the bar before the error is printed
+        bar.close()
 
 
 def resolve_device(name: str = "auto") -> "torch.device":

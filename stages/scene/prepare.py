@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -274,10 +275,9 @@ def load_scene(
         src = load_source(Path(source), cfg.format)
     train_idx, test_idx = select_views(src, cfg)
     chosen = train_idx + test_idx
-    decoded = [
-        decode_view(src, src.views[i], cfg)
-        for i in track(chosen, total=len(chosen), desc="decode views", progress=lambda f, m: progress(0.8 * f, m))
-    ]
+    views = track(chosen, total=len(chosen), desc="decode views", progress=lambda f, m: progress(0.8 * f, m))
+    with closing(views):  # a bad view clears the progress bar before its error is printed
+        decoded = [decode_view(src, src.views[i], cfg) for i in views]
     train, test = decoded[: len(train_idx)], decoded[len(train_idx):]
     T, bbox, method = normalisation(src, train, cfg.bbox_padding)
     if not (np.isfinite(T).all() and np.isfinite(bbox).all() and np.all(bbox[1] > bbox[0])):
