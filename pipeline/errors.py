@@ -87,12 +87,12 @@ class OneLineFilter(logging.Filter):
     """Drops Luigi's records of reported bad inputs (their tracebacks) and, after one, Luigi's INFO chatter."""
 
     def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, BAD_INPUT):  # a failed run(): reported by the FAILURE event that Luigi fires next
+            return False
         messages = _state["reported"]
         if not messages:
             return True
-        exc = record.exc_info[1] if record.exc_info else None
-        if isinstance(exc, BAD_INPUT):
-            return False
         text = record.getMessage()
         if any(m in " ".join(text.split()) for m in messages):
             return False

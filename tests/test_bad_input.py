@@ -3,6 +3,7 @@ that names the file or key, before anything runs (no stage folder is written), f
 and, for a few, from ``luigi --module pipeline`` (a subprocess)."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 
 from pipeline import errors
-from pipeline.cli import main
+from pipeline.cli import main, run_tasks
 from stages.common import WriteError, write_image
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.model import Scene
@@ -375,6 +376,22 @@ def test_luigi_entry_point_prints_one_line_and_exits_2(case: Case, sources: dict
     assert not res.stdout.strip()
     assert_nothing_ran(workdir)
     assert "Traceback" in errors.log_path(workdir).read_text()  # the full traceback went to the log
+
+
+def test_bad_input_found_while_running_is_one_line_and_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                               capfd: pytest.CaptureFixture) -> None:
+    """An InputError raised inside a stage's run() (here a toy stage's) is reported the same way."""
+    from tests.toy_tasks import ToyMesh
+
+    monkeypatch.setenv("TOY_BAD_INPUT", "1")
+    task = ToyMesh(scene="demo", workdir=str(tmp_path))
+    errors.reset()
+    assert run_tasks([task], argparse.Namespace(workers=1, scheduler_host=None, scheduler_port=8082)) == 2
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+    points = task.inp("points") / "points.txt"
+    assert [line for line in err.splitlines() if errors.PREFIX in line] == [f"{errors.PREFIX}{points}: toy bad input"]
+    assert not task.folder.root.exists() and not task.folder.partial.exists()
 
 
 def test_verbose_prints_the_traceback_and_the_log_keeps_it(sources: dict[str, Path], tmp_path: Path,
