@@ -88,7 +88,7 @@ class StageTask(PipelineTask):
             return super().complete()
 
     def validate(self) -> None:
-        """Raise ``InputError`` / ``ConfigError`` for bad input this stage can see before anything runs (default: none)."""
+        """Raise ``InputError`` / ``ConfigError`` for bad input it can see before anything runs (default none)."""
 
     def check_inputs(self) -> None:
         """``validate()`` this stage and every stage upstream of it (each once per process)."""

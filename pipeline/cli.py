@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     console.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
     to_file = logging.FileHandler(log_file)
     to_file.setFormatter(logging.Formatter("%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"))
-    handlers = [(name, h) for name in ("pipeline", "stages") for h in (console, to_file)] + [("luigi-interface", to_file)]
+    handlers = [(name, h) for name in ("pipeline", "stages") for h in (console, to_file)]
+    handlers.append(("luigi-interface", to_file))
     for name, h in handlers:  # Luigi configures its own console handler of 'luigi-interface'
         logging.getLogger(name).addHandler(h)
         logging.getLogger(name).setLevel(logging.INFO)

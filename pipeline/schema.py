@@ -90,7 +90,8 @@ def _module_tree(module: str) -> ast.Module:
 
 
 def _eval(node: ast.expr, names: dict[str, Any]) -> Any:
-    return eval(compile(ast.Expression(node), "<type hint>", "eval"), dict(names))  # names: typing constructs only
+    """Value of a type expression of our own source, with only typing constructs in scope (no builtins)."""
+    return eval(compile(ast.Expression(node), "<type hint>", "eval"), {"__builtins__": {}, **names})
 
 
 @functools.lru_cache(maxsize=None)
@@ -104,10 +105,11 @@ def _names(module: str) -> dict[str, Any]:
             except ImportError:
                 continue
             names.update({a.asname or a.name: found[a.name] for a in node.names if a.name in found})
-        elif isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+        elif (isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name)
+              and isinstance(node.value, ast.Subscript)):
             try:
                 names[node.targets[0].id] = _eval(node.value, names)
-            except Exception:  # not a type alias
+            except Exception:  # a subscript that is not a type alias
                 pass
     return names
 
@@ -183,8 +185,8 @@ def check_type(key: str, value: Any, t: Any) -> Any:
                 raise bad from None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(f"expected a finite number, got {value!r}")
-    elif t is str:
-        if not isinstance(value, str):
+    elif t is str:  # None: an empty `--set key=`; a YAML number is its text (cluster.time: 10)
+        if isinstance(value, bool) or not (value is None or isinstance(value, (str, int, float))):
             raise bad
     elif t is dict:
         if not isinstance(value, Mapping):

@@ -13,7 +13,7 @@ class CycleConfig:
 
 @dataclass
 class ClusterConfig:
-    backend: Literal["local", "slurm"] = "local"  # local | slurm — where stages run; never part of a signature (same folders either way)
+    backend: Literal["local", "slurm"] = "local"  # where stages run; never part of a signature (same folders either way)
     partition: str = ""  # Slurm partition (--partition) of every job; empty = the cluster's default partition
     gpu_partition: str = ""  # partition of GPU stages (when gpus > 0); empty = `partition`
     cpus: int = 4  # CPUs of each job (--cpus-per-task)

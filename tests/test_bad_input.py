@@ -114,6 +114,12 @@ def colmap_image_pose(values: str) -> Callable[[Path], None]:
     return edit
 
 
+def drop_focals(d: dict) -> None:
+    for entry in (d, *d["frames"]):
+        entry.pop("fl_x", None)
+        entry.pop("fl_y", None)
+
+
 def first(src: Path, pattern: str) -> Path:
     return sorted(src.glob(pattern))[0]
 
@@ -181,7 +187,7 @@ DTU_CASES = [
     Case("dtu-field-of-view", "dtu", ("{src}/cameras_sphere.npz", "field of view", "1..170"),
          lambda s: edit_npz(s / "cameras_sphere.npz", world_mat(2, narrow_rows))),
     Case("dtu-non-finite-scale-mat", "dtu", ("{src}/cameras_sphere.npz", "scale_mat_0"),
-         lambda s: edit_npz(s / "cameras_sphere.npz", lambda c: c.__setitem__("scale_mat_0", c["scale_mat_0"] * np.nan))),
+         lambda s: edit_npz(s / "cameras_sphere.npz", lambda c: c.update(scale_mat_0=c["scale_mat_0"] * np.nan))),
     Case("dtu-camera-gap", "dtu", ("{src}/cameras_sphere.npz", "expected world_mat_0 ... world_mat_"),
          lambda s: edit_npz(s / "cameras_sphere.npz", lambda c: c.pop("world_mat_2"))),
     Case("dtu-camera-file-garbage", "dtu", ("{src}/cameras_sphere.npz", "unreadable camera file"),
@@ -190,7 +196,8 @@ DTU_CASES = [
          lambda s: (s / "image" / "000002.png").unlink()),
     Case("dtu-corrupt-image", "dtu", ("{src}/image/000001.png", "unreadable or corrupt image"),
          lambda s: (s / "image" / "000001.png").write_bytes(b"definitely not a png" * 10)),
-    Case("dtu-mask-count", "dtu", ("{src}/mask", "4 masks but 5 cameras"), lambda s: (s / "mask" / "000004.png").unlink()),
+    Case("dtu-mask-count", "dtu", ("{src}/mask", "4 masks but 5 cameras"),
+         lambda s: (s / "mask" / "000004.png").unlink()),
     Case("dtu-mask-size", "dtu", ("{src}/mask/000000.png", "mask is 12x10"),
          lambda s: cv2.imwrite(str(s / "mask" / "000000.png"), np.zeros((10, 12, 3), np.uint8))),
     Case("dtu-gt-mesh-garbage", "dtu", ("{src}/gt_mesh.ply",), lambda s: (s / "gt_mesh.ply").write_text("ply\nbroken")),
@@ -257,9 +264,10 @@ INGP_CASES = [
     Case("ingp-focal-negative", "ingp", (INGP, "focal length must be positive"),
          lambda s: edit_json(s / INGP, frame(0, fl_x=-30.0))),
     Case("ingp-focal-huge", "ingp", (INGP, "field of view"), lambda s: edit_json(s / INGP, frame(1, fl_x=1e9))),
-    Case("ingp-focal-string", "ingp", (INGP, "malformed intrinsics"), lambda s: edit_json(s / INGP, frame(0, fl_x="long"))),
+    Case("ingp-focal-string", "ingp", (INGP, "malformed intrinsics"),
+         lambda s: edit_json(s / INGP, frame(0, fl_x="long"))),
     Case("ingp-no-focal", "ingp", (INGP, "no focal length"),
-         lambda s: edit_json(s / INGP, lambda d: [f.pop(k, None) for f in [d, *d["frames"]] for k in ("fl_x", "fl_y")])),
+         lambda s: edit_json(s / INGP, drop_focals)),
     Case("ingp-fisheye", "ingp", (INGP, "fisheye"), lambda s: edit_json(s / INGP, lambda d: d.update(is_fisheye=True))),
     Case("ingp-size-mismatch", "ingp", ("{src}/images/", "but transforms.json says 40x32"),
          lambda s: edit_json(s / INGP, frame(0, w=40))),
@@ -276,7 +284,8 @@ COLMAP_CASES = [
          colmap_camera("1 PINHOLE thirty-two")),
     Case("colmap-fisheye-camera", "colmap", ("cameras.txt", "OPENCV_FISHEYE is not supported"),
          colmap_camera("1 OPENCV_FISHEYE 32 32 40 40 16 16 0 0 0 0")),
-    Case("colmap-field-of-view", "colmap", ("cameras.txt", "field of view"), colmap_camera("1 PINHOLE 32 32 0.1 0.1 16 16")),
+    Case("colmap-field-of-view", "colmap", ("cameras.txt", "field of view"),
+         colmap_camera("1 PINHOLE 32 32 0.1 0.1 16 16")),
     Case("colmap-non-finite-pose", "colmap", ("{src}/sparse/0", "unreadable COLMAP model"),
          colmap_image_pose("1 0 0 0 inf 0 4")),
     Case("colmap-no-registered-image", "colmap", ("{src}/sparse/0", "no registered images"),

@@ -200,7 +200,8 @@ def check_views(scene: SourceScene) -> None:
     names: dict[str, SourceView] = {}
     for v in scene.views:
         if v.name in names:
-            raise InputError(v.camera_file or scene.root, f"two views are named {v.name!r} (image stems must be unique)")
+            raise InputError(v.camera_file or scene.root,
+                             f"two views are named {v.name!r} (image stems must be unique)")
         names[v.name] = v
 
 
