@@ -1,5 +1,5 @@
-"""Small utilities shared by every stage: progress reporting, step schedules, devices, input errors, file hashes,
-checkpoints."""
+"""Small utilities shared by every stage: progress reporting, step schedules, devices, input and write errors, image
+writing, file hashes, checkpoints."""
 from __future__ import annotations
 
 import hashlib
@@ -37,6 +37,26 @@ class InputError(ValueError):
         super().__init__(f"{self.path}: {problem}")
 
 
+class WriteError(OSError):
+    """A file could not be written (disk full, read-only folder, ...): the message names the file."""
+
+    def __init__(self, path: Any, problem: str = "could not be written (disk full or read-only?)"):
+        self.path = str(path)
+        super().__init__(f"{self.path}: {problem}")
+
+
+def write_image(path: Any, image: Any) -> None:
+    """``cv2.imwrite`` that raises ``WriteError`` naming the file when OpenCV could not write it."""
+    import cv2
+
+    try:
+        ok = cv2.imwrite(str(path), image)
+    except cv2.error as e:
+        raise WriteError(path, f"could not be written ({' '.join(str(e).split())})") from e
+    if not ok:
+        raise WriteError(path)
+
+
 def track(
     iterable: Iterable[T],
     total: int,
@@ -58,16 +78,18 @@ def track(
     # In a log file (no TTY) a bar line every second would flood it: update every 30 s there.
     interval = 1.0 if sys.stderr.isatty() else 30.0
     bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=interval)
-    for i, item in enumerate(bar):
-        yield item
-        if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
-            msg = f"{desc} {i + 1}/{total}"
-            if postfix is not None:
-                extra = postfix()
-                msg += f" {extra}"
-                bar.set_postfix_str(extra, refresh=False)
-            progress((i + 1) / max(total, 1), msg)
-    bar.close()
+    try:
+        for i, item in enumerate(bar):
+            yield item
+            if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
+                msg = f"{desc} {i + 1}/{total}"
+                if postfix is not None:
+                    extra = postfix()
+                    msg += f" {extra}"
+                    bar.set_postfix_str(extra, refresh=False)
+                progress((i + 1) / max(total, 1), msg)
+    finally:  # also when the loop stops on an error: clear the bar before the error is printed
+        bar.close()
 
 
 # Auto cadence (log_every / checkpoint_every = 0): about this many log.csv rows and checkpoints per run.

@@ -23,7 +23,7 @@ from types import ModuleType
 
 from stages.common import InputError
 from stages.scene.formats import blender, colmap, dtu, ingp
-from stages.scene.source import SourceScene, inside_folder
+from stages.scene.source import SourceScene, check_views, inside_folder
 
 # Detection order matters: a Blender folder may also hold a transforms.json.
 FORMATS: dict[str, ModuleType] = {"dtu": dtu, "blender": blender, "ingp": ingp, "colmap": colmap}
@@ -61,4 +61,5 @@ def load_source(folder: Path, fmt: str = "auto") -> SourceScene:
         for path in (view.image, view.mask, view.normal):
             if isinstance(path, Path):
                 inside_folder(folder, path, view.camera_file.name if view.camera_file else view.name)
+    check_views(scene)
     return scene

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from stages import logger
 from stages.common import (
     CHECKPOINTS_PER_RUN, LOG_ROWS_PER_RUN, ProgressFn, config_to_dict, every_or_auto, read_checkpoint, track,
+    write_image,
 )
 from stages.scene.model import View
 from stages.sdf import grid as G
@@ -402,7 +403,7 @@ def render_test_views(
             cfg.render_chunk, cfg.gradient,
         )  # fmt: skip
         rgb = out["rgb"]
-        cv2.imwrite(str(folder / f"{v.name}.png"), cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        write_image(folder / f"{v.name}.png", cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
         if v.image.exists():
             mse = float(np.mean((rgb - v.load_rgb()) ** 2))
             psnrs.append(-10 * math.log10(max(mse, 1e-10)))
