@@ -20,6 +20,11 @@ class SceneConfig:
     downscale: int = 1  # integer image downscale factor (K is scaled with it)
     background: Background = "white"  # composite images over this colour where a mask / alpha exists; none keeps them
     bbox_padding: float = 0.05  # relative padding of the object bounding box (per axis, of its extent)
+    simulated_normals: bool = False  # write simulated monocular normal priors from the GT mesh (a stand-in for an estimator)
+    simulated_normals_noise_deg: float = 5.0  # RMS angle of their per-pixel noise
+    simulated_normals_bias_deg: float = 10.0  # angle of their smooth bias (a rotation field, at most this)
+    simulated_normals_bias_cells: int = 4  # cells per image side of the coarse grid the bias is interpolated from
+    simulated_normals_seed: int = 0  # seed of the noise and the bias (with the view's index)
 
 
 @dataclass

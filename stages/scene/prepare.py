@@ -27,6 +27,7 @@ from stages.scene.normalize import (
     bounds_from_cameras, bounds_from_points, c2w_to_normalised, pad_bounds, sphere_from_bounds, transform_bounds,
     transform_points, visual_hull_bounds,
 )
+from stages.scene.simulated_normals import write_simulated_normals
 from stages.scene.source import SourceScene, SourceView, read_mask, read_normal, read_rgba
 
 DEMO = "demo"
@@ -266,6 +267,8 @@ def run_prepare_scene(
         raise InputError(source, f"scene.downscale must be a positive integer, got {cfg.downscale}")
     progress(0.0, "loading source")
     src = make_demo_scene(demo_cfg) if str(source) == DEMO else load_source(Path(source), cfg.format)
+    if cfg.simulated_normals and src.gt_mesh is None:
+        raise InputError(source, "scene.simulated_normals needs a ground-truth mesh (gt_mesh.ply), the scene has none")
     train_idx, test_idx = select_views(src, cfg)
     chosen = [(i, "train") for i in train_idx] + [(i, "test") for i in test_idx]
     decoded = [
@@ -285,6 +288,8 @@ def run_prepare_scene(
         mesh.vertices = transform_points(np.linalg.inv(T), np.asarray(mesh.vertices))
         gt_mesh = out_dir / "gt_mesh.ply"
         mesh.export(gt_mesh)
+        if cfg.simulated_normals:
+            write_simulated_normals(mesh, views, cfg, out_dir)
     scene = Scene(
         name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
         background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
@@ -296,7 +301,7 @@ def run_prepare_scene(
     result = PrepareResult(
         name=src.name, format=src.format, n_train=len(train_idx), n_test=len(test_idx), width=first.width,
         height=first.height, train_names=[v.name for v in views[: len(train_idx)]],
-        has_masks=all(d.mask is not None for d in decoded), has_normals=all(d.normal is not None for d in decoded),
+        has_masks=all(d.mask is not None for d in decoded), has_normals=all(v.normal is not None for v in views),
         has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
         seconds=round(time.time() - t0, 3),
     )
