@@ -115,6 +115,9 @@ class Trainer:
         sdf_gradient: Optional[SDFGradient] = None,
     ):  # fmt: skip
         self.model, self.pool, self.cfg = model, pool, cfg
+        if cfg.normal_weight > 0 and not pool.has_normals:
+            logger.warning("normal_weight %g but the training views have no normal prior: the normal loss is off "
+                           "(scene.simulated_normals makes priors from a GT mesh)", cfg.normal_weight)
         self.sdf_gradient = sdf_gradient
         self.background = torch.as_tensor(background, dtype=torch.float32, device=model.device)
         self.geo_rgb_weight = geo_rgb_weight
