@@ -249,23 +249,34 @@ ABLATION_ROWS: list[tuple[str, str, int, str]] = [
 ]
 
 
+NO_NORMAL_LOSS = "coarse_sdf.normal_weight=0 fine_sdf.normal_weight=0"  # the mesh row that the normal row is compared to
+NORMAL_ROW = "3DGS init: mesh + cleaning + normal loss"
+
+
 class Ablation(StageTask):
     """SurfaceSplat 1 and 2 cycles, both baselines and the initialisation ablation in one table (md + csv)."""
 
     def rows(self) -> list[tuple[str, str, int, str]]:
         rows = list(ABLATION_ROWS)
-        if self.has_normal_priors():
-            rows.append(("3DGS init: mesh + cleaning + normal loss", "gaussians", 1, "coarse_sdf.normal_weight=0.05"))
+        priors = self.normal_prior_overrides()
+        if priors is not None:  # "mesh + cleaning" without the normal loss vs with it, on priors
+            rows = [(label, m, c, NO_NORMAL_LOSS) if label == "3DGS init: mesh + cleaning" else (label, m, c, x)
+                    for label, m, c, x in rows]  # fmt: skip
+            rows.append((NORMAL_ROW, "gaussians", 1, priors))
         from pipeline.neusg import NEUSG_ROWS
 
         return rows + NEUSG_ROWS
 
-    def has_normal_priors(self) -> bool:
+    def normal_prior_overrides(self) -> Optional[str]:
+        """Overrides of the normal-loss row: "" when the training views have priors, simulated priors when the scene
+        has a GT mesh instead, None (no row) otherwise or while the scene is not prepared."""
         scene = self.clone(PrepareScene)
         if not scene.complete():
-            return False
+            return None
         data = json.loads((scene.folder.root / "scene.json").read_text())
-        return any(v.get("normal") for v in data["views"] if v.get("split") == "train")
+        if any(v.get("normal") for v in data["views"] if v.get("split") == "train"):
+            return ""
+        return "scene.simulated_normals=true" if data.get("gt_mesh") else None
 
     def upstream(self) -> dict[str, StageTask]:
         return {
