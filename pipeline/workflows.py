@@ -251,6 +251,7 @@ ABLATION_ROWS: list[tuple[str, str, int, str]] = [
 
 NO_NORMAL_LOSS = "coarse_sdf.normal_weight=0 fine_sdf.normal_weight=0"  # the mesh row that the normal row is compared to
 NORMAL_ROW = "3DGS init: mesh + cleaning + normal loss"
+SIMULATED_PRIORS = "scene.simulated_normals=true"  # the normal row on a scene with a GT mesh and no priors
 
 
 class Ablation(StageTask):
@@ -268,15 +269,17 @@ class Ablation(StageTask):
         return rows + NEUSG_ROWS
 
     def normal_prior_overrides(self) -> Optional[str]:
-        """Overrides of the normal-loss row: "" when the training views have priors, simulated priors when the scene
-        has a GT mesh instead, None (no row) otherwise or while the scene is not prepared."""
-        scene = self.clone(PrepareScene)
-        if not scene.complete():
-            return None
-        data = json.loads((scene.folder.root / "scene.json").read_text())
-        if any(v.get("normal") for v in data["views"] if v.get("split") == "train"):
+        """Overrides of the normal-loss row: "" when the source has normal priors, simulated priors when it has a GT
+        mesh instead (the demo does), None (no row) otherwise. Read from the source folder, not the prepared scene,
+        so that the rows (and this task's inputs) are the same before and after PrepareScene has run."""
+        from stages.scene.source import NORMAL_FOLDERS
+
+        if self.is_builtin_scene:
+            return SIMULATED_PRIORS
+        root = Path(self.scene)
+        if any((root / folder).is_dir() for folder in NORMAL_FOLDERS):
             return ""
-        return "scene.simulated_normals=true" if data.get("gt_mesh") else None
+        return SIMULATED_PRIORS if (root / "gt_mesh.ply").is_file() else None
 
     def upstream(self) -> dict[str, StageTask]:
         return {

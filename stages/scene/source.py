@@ -122,9 +122,12 @@ def read_normal(path: Path) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)
 
 
+NORMAL_FOLDERS = ("normals", "normal")  # folders of the scene root that hold normal priors, in the order searched
+
+
 def find_normal(root: Path, relative: Path) -> Optional[Path]:
     """Normal prior of an image: ``<root>/normal[s]/<relative without suffix>.{npy,png}``, else ``.../<stem>.*``."""
-    for folder in ("normals", "normal"):
+    for folder in NORMAL_FOLDERS:
         base = root / folder
         if not base.is_dir():
             continue
