@@ -133,11 +133,12 @@ def test_ablation_table_has_every_row(one_cycle: Path) -> None:
     import csv
 
     rows = {r["method"]: r for r in csv.DictReader(table.open())}
-    from pipeline.workflows import ABLATION_ROWS
-    from pipeline.neusg import NEUSG_ROWS
+    import pipeline
+    from pipeline.workflows import NORMAL_ROW
 
-    assert set(rows) == {label for label, *_ in ABLATION_ROWS + NEUSG_ROWS}
-    for label, method, *_ in ABLATION_ROWS + NEUSG_ROWS:
+    expected = pipeline.Ablation(scene="demo", config="configs/tiny.yaml", workdir=str(one_cycle)).rows()
+    assert set(rows) == {label for label, *_ in expected} and NORMAL_ROW in rows  # the demo: simulated priors
+    for label, method, *_ in expected:
         if method != "visual_hull":  # the hull has a mesh, no renders
             assert float(rows[label]["psnr"]) > 5, label
         if method != "gaussians":

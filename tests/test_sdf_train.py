@@ -361,3 +361,40 @@ def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
 
     f, _ = grid_sdf(model)(torch.as_tensor(points, dtype=torch.float32), False)
     assert vol.config["point_weight"] == 0.5 and float(f.abs().mean()) < 0.5 * vol.geom.voxel_size
+
+
+def test_normal_loss_changes_the_sdf_step_when_priors_exist(scene_dir):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(scene_dir)
+    pool = PixelPool(scene.train_views, [1.0] * 6, torch.device("cpu"))
+    assert pool.has_normals
+    grids = {}
+    for weight in (0.0, 0.5):
+        cfg = coarse_cfg(render_test=False, normal_weight=weight)
+        torch.manual_seed(0)  # the same colour MLP in both runs
+        model, _ = initial_model(scene, cfg, torch.device("cpu"))
+        stats = Trainer(model, pool, cfg, scene.background_rgb).step(0)
+        assert (stats.normal > 0) == (weight > 0)
+        grids[weight] = model.sdf.clone()
+    assert not torch.equal(grids[0.0], grids[0.5])
+
+
+def test_normal_weight_without_priors_warns_once(tmp_path, caplog):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(write_sphere_scene(tmp_path, n_train=2, n_test=0, resolution=16))
+    cfg = coarse_cfg(render_test=False, normal_weight=0.05)
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    with caplog.at_level("WARNING", logger="stages"):
+        trainer = Trainer(model, PixelPool(scene.train_views, [1.0] * 2, model.device), cfg, scene.background_rgb)
+        for it in range(3):
+            trainer.step(it)
+    assert [r.getMessage() for r in caplog.records if "normal prior" in r.getMessage()] == [
+        "normal_weight 0.05 but the training views have no normal prior: the normal loss is off "
+        "(scene.simulated_normals makes priors from a GT mesh)"
+    ]
