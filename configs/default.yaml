@@ -14,7 +14,7 @@ scene:                  # PrepareScene: loading and normalising the source scene
   downscale: 1          # integer image downscale factor (K scaled with it)
   background: white     # white | black | none — composite images over this colour where a mask/alpha exists
   bbox_padding: 0.05    # relative padding of the object bounding box
-  simulated_normals: false  # GT-mesh scenes: priors = true normals + noise + smooth bias (monocular stand-in; replaces real ones)
+  simulated_normals: false  # GT-mesh scenes: priors = true normals + noise + smooth bias (a monocular stand-in)
   simulated_normals_noise_deg: 5.0  # RMS angle (degrees) of the per-pixel noise of the simulated priors
   simulated_normals_bias_deg: 10.0  # angle (degrees) of their low-frequency bias: a rotation field, at most this
   simulated_normals_bias_cells: 4   # cells per image side of the random grid the bias is bilinear between
