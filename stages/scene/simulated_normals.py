@@ -1,11 +1,11 @@
 """Simulated monocular normal priors (``scene.simulated_normals``), a stand-in for a monocular normal estimator.
 
 For a scene with a ground-truth mesh, each view gets the true camera-frame normals of the mesh (open3d ray casting,
-face normals turned towards the camera), perturbed the way an estimator errs:
+face normals turned towards the camera), perturbed the way an estimator errs (keys ``scene.simulated_normals_*``):
 
-- a smooth low-frequency bias: a rotation field whose rotation vectors (random axis, angle ``simulated_normals_bias_deg``) sit on a
-  coarse ``(cells + 1) x (cells + 1)`` grid over the image and are bilinearly interpolated in between, so the bias
-  is at most ``bias_deg`` and varies slowly across the image;
+- a smooth low-frequency bias: a rotation field whose rotation vectors (random axis, angle ``bias_deg``) sit on a
+  coarse ``(bias_cells + 1)^2`` grid over the image and are bilinearly interpolated in between, so the bias is at
+  most ``bias_deg`` and varies slowly across the image;
 - per-pixel angular noise: each normal tilts by an isotropic Gaussian tangent offset whose RMS angle is ``noise_deg``.
 
 Background pixels get zero normals (invalid for the SDF loss). Seeded per view: the same seed gives the same priors.
@@ -60,10 +60,9 @@ def perturb(normals: np.ndarray, cfg: SceneConfig, rng: np.random.Generator) -> 
     g = rng.normal(scale=np.radians(cfg.simulated_normals_noise_deg) / np.sqrt(2.0), size=n.shape)
     tangent = g - n * np.sum(g * n, -1, keepdims=True)  # isotropic in the tangent plane: RMS angle = noise_deg
     n = rotate(n, np.cross(n, tangent))  # tilt towards the tangent offset by its length
-    fg = np.linalg.norm(normals, axis=-1) > 0.5
-    return np.where(fg[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), 0.0).astype(
-        np.float32
-    )
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    fg = np.linalg.norm(normals, axis=-1, keepdims=True) > 0.5
+    return np.where(fg, n, 0.0).astype(np.float32)
 
 
 def simulated_normals(mesh: trimesh.Trimesh, views: list[View], cfg: SceneConfig) -> list[np.ndarray]:
