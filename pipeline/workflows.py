@@ -277,23 +277,37 @@ ABLATION_ROWS: list[tuple[str, str, int, str]] = [
 ]
 
 
+NO_NORMAL_LOSS = "coarse_sdf.normal_weight=0 fine_sdf.normal_weight=0"  # the mesh row that the normal row is compared to
+NORMAL_ROW = "3DGS init: mesh + cleaning + normal loss"
+SIMULATED_PRIORS = "scene.simulated_normals=true"  # the normal row on a scene with a GT mesh and no priors
+
+
 class Ablation(StageTask):
     """SurfaceSplat 1 and 2 cycles, both baselines and the initialisation ablation in one table (md + csv)."""
 
     def rows(self) -> list[tuple[str, str, int, str]]:
         rows = list(ABLATION_ROWS)
-        if self.has_normal_priors():
-            rows.append(("3DGS init: mesh + cleaning + normal loss", "gaussians", 1, "coarse_sdf.normal_weight=0.05"))
+        priors = self.normal_prior_overrides()
+        if priors is not None:  # "mesh + cleaning" without the normal loss vs with it, on priors
+            rows = [(label, m, c, NO_NORMAL_LOSS) if label == "3DGS init: mesh + cleaning" else (label, m, c, x)
+                    for label, m, c, x in rows]  # fmt: skip
+            rows.append((NORMAL_ROW, "gaussians", 1, priors))
         from pipeline.neusg import NEUSG_ROWS
 
         return rows + NEUSG_ROWS
 
-    def has_normal_priors(self) -> bool:
-        scene = self.clone(PrepareScene)
-        if not scene.complete():
-            return False
-        data = json.loads((scene.folder.root / "scene.json").read_text())
-        return any(v.get("normal") for v in data["views"] if v.get("split") == "train")
+    def normal_prior_overrides(self) -> Optional[str]:
+        """Overrides of the normal-loss row: "" when the source has normal priors, simulated priors when it has a GT
+        mesh instead (the demo does), None (no row) otherwise. Read from the source folder, not the prepared scene,
+        so that the rows (and this task's inputs) are the same before and after PrepareScene has run."""
+        from stages.scene.source import NORMAL_FOLDERS
+
+        if self.is_builtin_scene:
+            return SIMULATED_PRIORS
+        root = Path(self.scene)
+        if any((root / folder).is_dir() for folder in NORMAL_FOLDERS):
+            return ""
+        return SIMULATED_PRIORS if (root / "gt_mesh.ply").is_file() else None
 
     def upstream(self) -> dict[str, StageTask]:
         return {

@@ -27,6 +27,7 @@ from stages.scene.normalize import (
     bounds_from_cameras, bounds_from_points, c2w_to_normalised, pad_bounds, sphere_from_bounds, transform_bounds,
     transform_points, visual_hull_bounds,
 )
+from stages.scene.simulated_normals import write_simulated_normals
 from stages.scene.source import SourceScene, SourceView, read_mask, read_normal, read_rgba
 
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
@@ -269,6 +270,8 @@ def load_scene(
         src = make_demo_scene(demo_cfg)
     else:
         src = load_source(Path(source), cfg.format)
+    if cfg.simulated_normals and src.gt_mesh is None:
+        raise InputError(source, "scene.simulated_normals needs a ground-truth mesh (gt_mesh.ply), the scene has none")
     train_idx, test_idx = select_views(src, cfg)
     chosen = train_idx + test_idx
     views = track(chosen, total=len(chosen), desc="decode views", progress=lambda f, m: progress(0.8 * f, m))
@@ -302,6 +305,8 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
         mesh.vertices = transform_points(np.linalg.inv(T), np.asarray(mesh.vertices))
         gt_mesh = out_dir / "gt_mesh.ply"
         mesh.export(gt_mesh)
+        if cfg.simulated_normals:
+            write_simulated_normals(mesh, views, cfg, out_dir)
     scene = Scene(
         name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
         background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
@@ -314,7 +319,7 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
     result = PrepareResult(
         name=src.name, format=src.format, n_train=n_train, n_test=len(loaded.test), width=first.width,
         height=first.height, train_names=[v.name for v in views[:n_train]],
-        has_masks=all(d.mask is not None for d in decoded), has_normals=all(d.normal is not None for d in decoded),
+        has_masks=all(d.mask is not None for d in decoded), has_normals=all(v.normal is not None for v in views),
         has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
         seconds=round(loaded.seconds + time.time() - t0, 3),
     )
