@@ -137,7 +137,8 @@ def test_sparse_adam_equals_adam_on_touched_rows():
 
 
 def test_shared_second_moment_keeps_the_shape_of_the_gradient():
-    """Per entry, Adam's first step is lr * sign(g) (a smooth gradient gives a flat step); shared, it is lr * g / RMS."""
+    """Per entry, Adam's first step is lr * sign(g) (a smooth gradient gives a flat step); shared, it is lr * g / RMS;
+    blend, lr * g / (|g| + RMS)."""
     g = torch.linspace(0.1, 1.0, 20)[:, None]  # [20, 1] a smooth ramp
     rows = torch.arange(20)
     per_entry, shared = torch.zeros(20, 1), torch.zeros(20, 1)
@@ -145,6 +146,9 @@ def test_shared_second_moment_keeps_the_shape_of_the_gradient():
     SparseAdam(shared, lr=0.01, second_moment="shared").step(rows, g)
     assert torch.allclose(per_entry, torch.full_like(per_entry, -0.01))
     assert torch.allclose(shared, -0.01 * g / g.pow(2).mean().sqrt(), atol=1e-6)
+    blend = torch.zeros(20, 1)  # first step: lr * g / (|g| + RMS): below lr, and growing with |g|
+    SparseAdam(blend, lr=0.01, second_moment="blend").step(rows, g)
+    assert torch.allclose(blend, -0.01 * g / (g.abs() + g.pow(2).mean().sqrt()), atol=1e-6)
 
 
 def test_resample_is_exact_for_linear_fields():

@@ -158,10 +158,10 @@ def test_blur_dense_keeps_linear_fields_and_damps_noise():
     assert G.blur_dense(noise, geom, kernel).std() < 0.3 * noise.std()
 
 
-@pytest.mark.parametrize("smooth_render", [False, True])
-def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path, smooth_render):
+@pytest.mark.parametrize("smooth_render, second_moment", [(False, "per_entry"), (True, "per_entry"), (False, "blend")])
+def test_resume_from_checkpoint_matches_uninterrupted_run(scene_dir, tmp_path, smooth_render, second_moment):
     cfg = coarse_cfg(iterations=40, checkpoint_every=20, render_test=False, resolution=20, hull_resolution=20,
-                     smooth_render=smooth_render)  # fmt: skip
+                     smooth_render=smooth_render, sdf_second_moment=second_moment)  # fmt: skip
     ref = tmp_path / "ref"
     ref.mkdir()
     run_coarse_sdf(scene_dir, cfg, ref)
