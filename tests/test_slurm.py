@@ -214,8 +214,9 @@ def test_dead_job_is_resubmitted_and_resumes_from_checkpoint(slurm, tmp_path):
     assert json.loads((task.folder.root / "result.json").read_text()) == [v**5 for v in values]
 
 
-def test_unrecorded_job_in_the_queue_is_adopted(slurm, tmp_path):
+def test_unrecorded_job_in_the_queue_is_adopted(slurm, tmp_path, monkeypatch):
     """A run killed between sbatch and recording the id: the rerun finds the job by its name in squeue."""
+    monkeypatch.setenv(TRUSTED_MODULES_ENV, "tests.slurm_tasks")  # the jobs sbatch'ed from this process inherit it
     task = TinyPower(scene="demo", workdir=str(slurm), set=SLURM, power=6, delay=0.3)
     assert luigi.build([task.clone(TinySource)], local_scheduler=True, workers=1, log_level="WARNING")
     files = JobFiles(task.folder.root)
