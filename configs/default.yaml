@@ -6,7 +6,7 @@ device: auto            # auto | cpu | cuda | cuda:N — where torch stages run 
 threads: 0              # torch CPU threads per stage process; 0 = torch's default (not part of any signature)
 
 scene:                  # PrepareScene: loading and normalising the source scene (stages/scene/config.py)
-  format: auto          # auto | dtu | blender | ingp | colmap — source layout; auto detects it
+  format: auto          # auto | dtu | mobilebrick | blender | ingp | llff | colmap — source layout; auto detects it
   train_views: null     # list of view indices for training (e.g. DTU 3-view [25, 22, 28]); null = by n_train / all
   n_train: null         # number of training views chosen evenly when train_views is null; null = all non-test views
   test_views: null      # list of held-out view indices; null = the format's test split, else views not used for training

@@ -54,7 +54,7 @@ def matched(a: Scene, b: Scene, fmt: str) -> list[tuple]:
     return [(v, by_name[v.name]) for v in a.views]
 
 
-@pytest.mark.parametrize("fmt", ["dtu", "blender", "ingp", "colmap", "colmap_bin"])
+@pytest.mark.parametrize("fmt", ["dtu", "mobilebrick", "blender", "ingp", "llff", "colmap", "colmap_bin"])
 def test_round_trip(scene_a: Scene, tmp_path: Path, fmt: str) -> None:
     src = tmp_path / "src"
     if fmt == "colmap_bin":

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-SceneFormat = Literal["auto", "dtu", "blender", "ingp", "colmap"]
+SceneFormat = Literal["auto", "dtu", "mobilebrick", "blender", "ingp", "llff", "colmap"]
 Background = Literal["white", "black", "none"]
 
 

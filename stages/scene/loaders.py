@@ -4,7 +4,10 @@ Formats (each module's docstring gives its exact layout):
 
 - ``dtu``: DTU / NeuS, ``cameras_sphere.npz`` + ``image/`` or ``images/`` + optional ``mask/``.
 - ``blender``: NeRF synthetic, ``transforms_{train,test,val}.json`` (``camera_angle_x``, OpenGL poses, RGBA images).
-- ``ingp``: instant-ngp, ``transforms.json`` (``fl_x``/``fl_y``/``cx``/``cy``/``w``/``h``, optional distortion).
+- ``mobilebrick``: MobileBrick sequence, ``image/`` + ``intrinsic/`` + ``pose/`` (+ ``mask/``, ``mesh/gt_mesh.ply``).
+- ``ingp``: instant-ngp / nerfstudio, ``transforms.json`` (``fl_x``/``fl_y``/``cx``/``cy``/``w``/``h``, optional
+  distortion; nerfstudio's ``mask_path``, ``depth_file_path``, ``applied_transform``).
+- ``llff``: ``poses_bounds.npy`` + ``images/`` (or ``images_<k>/``); read before a ``sparse/0`` beside it.
 - ``colmap``: ``sparse/0`` (or ``sparse/``) binary or text model + ``images/``.
 
 Optional extras, the same for every format:
@@ -14,7 +17,7 @@ Optional extras, the same for every format:
   image (OpenCV: x right, y down, z forward), same size as the image. ``normals/<relative image path>.npy`` is tried
   first (e.g. ``normals/train/r_0.npy`` for Blender), then ``normals/<stem>.npy``.
 - Masks for formats without their own (COLMAP, instant-ngp without alpha): ``masks/<stem>.png``, white = object.
-- ``gt_mesh.ply``: ground-truth mesh in the source's world coordinates.
+- ``gt_mesh.ply``: ground-truth mesh in the source's world coordinates (MobileBrick: ``mesh/gt_mesh.ply``).
 """
 from __future__ import annotations
 
@@ -22,12 +25,15 @@ from pathlib import Path
 from types import ModuleType
 
 from stages.common import InputError
-from stages.scene.formats import blender, colmap, dtu, ingp
+from stages.scene.formats import blender, colmap, dtu, ingp, llff, mobilebrick
 from stages.scene.source import SourceScene, check_views, inside_folder
 
-# Detection order matters: a Blender folder may also hold a transforms.json.
-FORMATS: dict[str, ModuleType] = {"dtu": dtu, "blender": blender, "ingp": ingp, "colmap": colmap}
-SIGNATURES = "cameras_sphere.npz (dtu), transforms_train.json (blender), transforms.json (ingp), sparse/0 (colmap)"
+# Detection order matters: a Blender folder may also hold a transforms.json, an LLFF folder a sparse/0.
+FORMATS: dict[str, ModuleType] = {
+    "dtu": dtu, "mobilebrick": mobilebrick, "blender": blender, "ingp": ingp, "llff": llff, "colmap": colmap,
+}
+SIGNATURES = ("cameras_sphere.npz (dtu), image/ + intrinsic/ + pose/ (mobilebrick), transforms_train.json (blender), "
+              "transforms.json (ingp), poses_bounds.npy (llff), sparse/0 (colmap)")
 
 
 def detect_format(folder: Path) -> str:
@@ -58,7 +64,7 @@ def load_source(folder: Path, fmt: str = "auto") -> SourceScene:
     if not scene.views:
         raise InputError(folder, "the scene has no views")
     for view in scene.views:
-        for path in (view.image, view.mask, view.normal):
+        for path in (view.image, view.mask, view.normal, view.depth):
             if isinstance(path, Path):
                 inside_folder(folder, path, view.camera_file.name if view.camera_file else view.name)
     check_views(scene)

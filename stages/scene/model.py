@@ -7,6 +7,8 @@ synthetic scenes) into this canonical layout, validated once, so no other stage 
     images/<name>.png   RGB, already downscaled and composited on the background where a mask exists
     masks/<name>.png    optional, 8-bit, 255 = object
     normals/<name>.npy  optional monocular normal prior, float32 [H, W, 3], unit vectors in the *camera* frame (OpenCV)
+    depths/<name>.<ext> optional depth map copied as the source stores it (nerfstudio depth_file_path): its own
+                        resolution and units, not downscaled; recorded for later use, no stage reads it yet
     gt_mesh.ply         optional ground-truth mesh, in normalised coordinates
 
 Conventions: camera-to-world ``c2w`` in the OpenCV convention (x right, y down, z forward), pinhole ``K`` in pixels
@@ -41,6 +43,7 @@ class View:
     mask: Optional[Path] = None  # absolute path of the mask PNG, if any
     normal: Optional[Path] = None  # absolute path of the normal prior .npy, if any
     split: Split = "train"  # train / test / extra (augmented views rendered by 3DGS)
+    depth: Optional[Path] = None  # absolute path of the source's depth map as stored (not read by any stage yet)
 
     @property
     def w2c(self) -> np.ndarray:
@@ -160,6 +163,7 @@ class Scene:
                     "image": rel(v.image),
                     "mask": rel(v.mask),
                     "normal": rel(v.normal),
+                    "depth": rel(v.depth),
                 }
                 for v in self.views
             ],
@@ -191,6 +195,7 @@ class Scene:
                 mask=ab(v.get("mask")),
                 normal=ab(v.get("normal")),
                 split=v.get("split", "train"),
+                depth=ab(v.get("depth")),
             )
             for v in data["views"]
         ]

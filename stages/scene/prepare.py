@@ -2,11 +2,12 @@
 
 Steps: load + validate the source, select train / test views, decode every selected view into memory (undistort,
 downscale, composite on the background), normalise coordinates so the object is inside the unit sphere, then write
-``images/``, ``masks/``, ``normals/``, ``gt_mesh.ply`` and ``scene.json``. Every input error is raised before the
+``images/``, ``masks/``, ``normals/``, ``depths/`` (copied as they are), ``gt_mesh.ply`` and ``scene.json``. Every input error is raised before the
 first file is written.
 """
 from __future__ import annotations
 
+import shutil
 import time
 from contextlib import closing
 from dataclasses import dataclass
@@ -226,7 +227,11 @@ def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View
     name = d.source.name
     image = out_dir / "images" / f"{name}.png"
     write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR))
-    mask = normal = None
+    mask = normal = depth = None
+    if d.source.depth is not None:
+        depth = out_dir / "depths" / f"{name}{d.source.depth.suffix}"
+        depth.parent.mkdir(exist_ok=True)
+        shutil.copyfile(d.source.depth, depth)
     if d.mask is not None:
         mask = out_dir / "masks" / f"{name}.png"
         write_image(mask, d.mask)
@@ -235,7 +240,7 @@ def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View
         np.save(normal, d.normal)
     return View(
         name=name, K=d.K, c2w=c2w_to_normalised(d.source.c2w, T), width=d.rgb.shape[1], height=d.rgb.shape[0],
-        image=image, mask=mask, normal=normal, split=split,  # type: ignore[arg-type]
+        image=image, mask=mask, normal=normal, split=split, depth=depth,  # type: ignore[arg-type]
     )
 
 

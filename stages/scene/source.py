@@ -33,6 +33,7 @@ class SourceView:
     image: ImageRef  # RGB(A) file, or uint8 array [H, W, 3|4]
     mask: Optional[ImageRef] = None  # mask file (any channels, > 127 = object) or uint8 array [H, W]; alpha wins if None
     normal: Optional[Path] = None  # normal prior: .npy float [H, W, 3] or 8-bit .png (n = rgb / 127.5 - 1), camera frame
+    depth: Optional[Path] = None  # depth map file as the source stores it (nerfstudio depth_file_path); copied, unused
     split: Optional[str] = None  # the format's own split ("train" / "test" / "val"), None when it has none
     dist: Optional[np.ndarray] = None  # OpenCV distortion (k1, k2, p1, p2[, k3, k4, k5, k6]) to undistort, None = pinhole
     camera_file: Optional[Path] = None  # the file the camera came from (named in error messages)
@@ -57,26 +58,48 @@ class SourceScene:
         return any(v.split == "test" for v in self.views)
 
 
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file from its header only.
+EXIF_ORIENTATION = 0x0112  # EXIF tag: how a viewer rotates / mirrors the stored pixels for display (1 = as stored)
+
+
+def check_orientation(path: Path, im: Image.Image) -> None:
+    """Reject an image whose EXIF Orientation is not 1: its cameras may be for the stored or for the displayed pixels.
 
     Raises:
-        InputError: the file is missing or not a readable image.
+        InputError: the tag is present and not 1 (the message says how to fix the file).
+    """
+    orientation = im.getexif().get(EXIF_ORIENTATION, 1)
+    if orientation != 1:
+        raise InputError(path, f"EXIF orientation {orientation} (a rotated or mirrored display) is not supported: "
+                               "cameras may be for the stored or the displayed pixels; store the pixels upright with "
+                               "orientation 1 (e.g. `mogrify -auto-orient`) and cameras for them, or drop the tag "
+                               "(`exiftool -Orientation=1 -n`) if the cameras are for the stored pixels")  # fmt: skip
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file from its header only (stored pixels; see ``check_orientation``).
+
+    Raises:
+        InputError: the file is missing, not a readable image, or has a non-identity EXIF orientation.
     """
     if not path.is_file():
         raise InputError(path, "missing image file")
     try:
         with Image.open(path) as im:
+            check_orientation(path, im)
             return int(im.width), int(im.height)
+    except InputError:
+        raise
     except Exception as e:  # PIL raises many types for garbage files
         raise InputError(path, f"unreadable or corrupt image ({type(e).__name__})") from e
 
 
 def read_rgba(ref: ImageRef) -> tuple[np.ndarray, Optional[np.ndarray]]:
-    """Decode an image into uint8 RGB [H, W, 3] and its alpha [H, W] (uint8) when it has one."""
+    """Decode an image into uint8 RGB [H, W, 3] and its alpha [H, W] (uint8) when it has one (stored pixel order:
+    a file with a non-identity EXIF orientation is rejected, ``check_orientation``)."""
     if isinstance(ref, np.ndarray):
         img = ref
     else:
+        image_size(ref)
         img = cv2.imread(str(ref), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise InputError(ref, "unreadable or corrupt image")
@@ -121,6 +144,14 @@ def read_normal(path: Path) -> np.ndarray:
     if not np.isfinite(n).all():
         raise InputError(path, "normal map has non-finite values")
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # image files a folder listing picks up (any case)
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files of a folder in sorted order."""
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
 NORMAL_FOLDERS = ("normals", "normal")  # folders of the scene root that hold normal priors, in the order searched
@@ -237,9 +268,9 @@ def pinhole_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips y and z: OpenGL/Blender camera axes <-> OpenCV camera axes
 
 
-def load_gt_mesh(root: Path) -> Optional[trimesh.Trimesh]:
-    """Optional ground-truth mesh ``<root>/gt_mesh.ply`` (source world coordinates)."""
-    path = root / "gt_mesh.ply"
+def load_gt_mesh(root: Path, name: str = "gt_mesh.ply") -> Optional[trimesh.Trimesh]:
+    """Optional ground-truth mesh ``<root>/<name>`` (source world coordinates)."""
+    path = root / name
     if not path.is_file():
         return None
     try:

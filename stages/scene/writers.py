@@ -1,4 +1,4 @@
-"""Write a prepared scene back out in each source format (DTU, Blender, instant-ngp, COLMAP).
+"""Write a prepared scene back out in each source format (DTU, MobileBrick, Blender, instant-ngp, LLFF, COLMAP).
 
 Used for round-trip tests of the loaders and to export a scene for other tools. Cameras are written in the *world*
 frame of the prepared scene (``scene.to_world`` applied); masks, normal priors and the ground-truth mesh go where the
@@ -55,11 +55,12 @@ def _write_extras(scene: Scene, view: View, folder: Path, normal_rel: Path, mask
         shutil.copyfile(view.mask, mask_path)
 
 
-def _write_gt_mesh(scene: Scene, folder: Path) -> None:
+def _write_gt_mesh(scene: Scene, folder: Path, name: str = "gt_mesh.ply") -> None:
     if scene.gt_mesh is not None:
         mesh = trimesh.load(scene.gt_mesh, force="mesh", process=False)
         mesh.vertices = transform_points(scene.to_world, np.asarray(mesh.vertices))
-        mesh.export(folder / "gt_mesh.ply")
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        mesh.export(folder / name)
 
 
 def _ordered(scene: Scene) -> list[View]:
@@ -86,6 +87,46 @@ def write_dtu(scene: Scene, folder: Path) -> Path:
             write_image(folder / "mask" / f"{name}.png", np.repeat(mask[..., None].astype(np.uint8) * 255, 3, 2))
         _write_extras(scene, view, folder, Path(f"{name}.npy"), None)
     np.savez(folder / "cameras_sphere.npz", **cams)
+    _write_gt_mesh(scene, folder)
+    return folder
+
+
+def write_mobilebrick(scene: Scene, folder: Path) -> Path:
+    """MobileBrick: ``image/<name>.png`` (lossless; the dataset's own are .jpg), ``intrinsic/`` and ``pose/`` text matrices (OpenCV), ``mask/``,
+    ``mesh/gt_mesh.ply``."""
+    for view in _ordered(scene):
+        for sub in ("image", "intrinsic", "pose"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        _write_rgb(view, folder / "image" / f"{view.name}.png", with_alpha=False)
+        K = np.asarray(view.K, np.float64).copy()
+        K[:2, 2] -= 0.5  # OpenCV puts pixel centres on integers
+        np.savetxt(folder / "intrinsic" / f"{view.name}.txt", K)
+        np.savetxt(folder / "pose" / f"{view.name}.txt", _world_c2w(scene, view))
+        _write_extras(scene, view, folder, Path(f"{view.name}.npy"), folder / "mask" / f"{view.name}.png")
+    _write_gt_mesh(scene, folder, "mesh/gt_mesh.ply")
+    return folder
+
+
+def write_llff(scene: Scene, folder: Path) -> Path:
+    """LLFF: ``poses_bounds.npy`` (rows in image-name order, [down, right, back, t, hwf] + near / far from the unit
+    sphere), ``images/``, ``masks/``.
+
+    Raises:
+        ValueError: a view's principal point is not the image centre or its focal lengths differ (LLFF has one).
+    """
+    rows = []
+    for view in sorted(_ordered(scene), key=lambda v: v.name):
+        K = view.K
+        if not (np.isclose(K[0, 2], 0.5 * view.width) and np.isclose(K[1, 2], 0.5 * view.height)
+                and np.isclose(K[0, 0], K[1, 1])):
+            raise ValueError(f"{view.name}: LLFF needs one focal length and the principal point at the image centre")
+        c2w = _world_c2w(scene, view)
+        P = np.stack([c2w[:3, 1], c2w[:3, 0], -c2w[:3, 2], c2w[:3, 3], [view.height, view.width, K[0, 0]]], 1)
+        dist = np.linalg.norm(view.c2w[:3, 3]) * scene.scale  # camera to the centre of the unit sphere, world units
+        rows.append(np.concatenate([P.ravel(), [max(dist - scene.scale, 1e-3), dist + scene.scale]]))
+        _write_rgb(view, folder / "images" / f"{view.name}.png", with_alpha=False)
+        _write_extras(scene, view, folder, Path(f"{view.name}.npy"), folder / "masks" / f"{view.name}.png")
+    np.save(folder / "poses_bounds.npy", np.array(rows))
     _write_gt_mesh(scene, folder)
     return folder
 
@@ -195,12 +236,13 @@ def write_colmap(scene: Scene, folder: Path, binary: bool = False, n_points: int
 
 
 WRITERS: dict[str, Callable[[Scene, Path], Path]] = {
-    "dtu": write_dtu, "blender": write_blender, "ingp": write_ingp, "colmap": write_colmap,
+    "dtu": write_dtu, "mobilebrick": write_mobilebrick, "blender": write_blender, "ingp": write_ingp,
+    "llff": write_llff, "colmap": write_colmap,
 }
 
 
 def write_scene(scene: Scene, folder: Path, fmt: str) -> Path:
-    """Write ``scene`` into ``folder`` in format ``fmt`` (dtu / blender / ingp / colmap). Returns the folder."""
+    """Write ``scene`` into ``folder`` in format ``fmt`` (a key of ``WRITERS``). Returns the folder."""
     if fmt not in WRITERS:
         raise ValueError(f"unknown format {fmt!r}: expected one of {sorted(WRITERS)}")
     return WRITERS[fmt](scene, Path(folder))

@@ -22,6 +22,7 @@ from stages.common import InputError
 from stages.scene.source import SourceScene, SourceView, check_camera, find_mask, find_normal, load_gt_mesh, pinhole_K
 
 CAMERA_NAMES = ("cameras.bin", "cameras.txt")
+MODEL_FILES = ("cameras", "images", "points3D")  # the files of a model, each as .bin or .txt
 
 
 def sparse_dir(folder: Path) -> Optional[Path]:
@@ -56,6 +57,10 @@ def load(folder: Path) -> SourceScene:
     model_dir = sparse_dir(folder)
     assert model_dir is not None
     cam_file = next(model_dir / n for n in CAMERA_NAMES if (model_dir / n).is_file())
+    ext = cam_file.suffix
+    missing = [f"{n}{ext}" for n in MODEL_FILES if not (model_dir / f"{n}{ext}").is_file()]
+    if missing:
+        raise InputError(model_dir, f"incomplete COLMAP model: {cam_file.name} without {' and '.join(missing)}")
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:

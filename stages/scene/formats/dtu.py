@@ -17,20 +17,16 @@ import cv2
 import numpy as np
 
 from stages.common import InputError
-from stages.scene.source import SourceScene, SourceView, check_camera, find_normal, image_size, load_gt_mesh
+from stages.scene.source import (
+    SourceScene, SourceView, check_camera, find_normal, image_size, list_images, load_gt_mesh,
+)
 
 CAMERA_FILE = "cameras_sphere.npz"
-IMAGE_EXTS = {".png", ".jpg", ".jpeg"}
 SKEW_TOL = 1e-3  # |skew| / fx below which skew is dropped; above it the camera is rejected
 
 
 def detect(folder: Path) -> bool:
     return (folder / CAMERA_FILE).is_file()
-
-
-def list_images(folder: Path) -> list[Path]:
-    """Image files of a folder in sorted order."""
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS)
 
 
 def decompose(P: np.ndarray, where: Path, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,15 +1,23 @@
-"""instant-ngp layout::
+"""instant-ngp / nerfstudio layout::
 
     transforms.json   fl_x, fl_y, cx, cy, w, h (or camera_angle_x/_y), optional k1 k2 [k3] p1 p2 (OpenCV radial +
                       tangential distortion: images are undistorted with OpenCV), optional "aabb" [[min], [max]] object
                       bounds in world coordinates, or instant-ngp's "scale" / "offset" (the object lies in the unit
                       cube [0, 1]^3 after p * scale + offset); frames[{file_path, transform_matrix (OpenGL c2w),
-                      optional per-frame intrinsics overriding the top level}]
+                      optional per-frame intrinsics overriding the top level, nerfstudio's optional mask_path
+                      and depth_file_path}], nerfstudio's optional "applied_transform" (3x4 or 4x4)
     images            wherever file_path points (RGBA: alpha = mask), optional masks/<stem>.png
     normal[s]/<stem>.*   optional normal priors
     gt_mesh.ply       optional ground-truth mesh (world coordinates)
 
 Fisheye cameras are rejected. Principal point and pixel centres follow instant-ngp (pixel centres at +0.5).
+
+nerfstudio's extras: ``mask_path`` is the view's mask (white = object, like ``masks/``; it wins over alpha and
+``masks/``); ``depth_file_path`` is copied into the prepared scene and recorded on the view (no stage reads it yet);
+``applied_transform`` is nerfstudio's map from the original data's coordinates (e.g. the COLMAP model's) to the
+coordinates the file's poses are saved in (``ns-process-data`` writes it), so it is undone: the world frame is the
+original capture's, and ``gt_mesh.ply``, ``aabb`` / ``scale`` / ``offset`` results and exports are in that frame
+(``aabb`` / ``scale`` / ``offset`` are read in the saved coordinates and mapped back with the poses).
 """
 from __future__ import annotations
 
@@ -20,7 +28,8 @@ from typing import Any, Optional
 import numpy as np
 
 from stages.common import InputError
-from stages.scene.formats.nerf_json import frame_c2w, frame_image, read_json
+from stages.scene.formats.nerf_json import frame_c2w, frame_file, frame_image, read_json
+from stages.scene.normalize import transform_bounds
 from stages.scene.source import (
     SourceScene, SourceView, check_camera, find_mask, find_normal, image_size, load_gt_mesh, pinhole_K,
 )
@@ -78,9 +87,44 @@ def object_bounds(data: dict[str, Any], where: Path) -> Optional[np.ndarray]:
     return None
 
 
+def original_from_saved(data: dict[str, Any], where: Path) -> Optional[np.ndarray]:
+    """[4, 4] inverse of nerfstudio's ``applied_transform`` (original -> saved coordinates), or None without one.
+
+    Raises:
+        InputError: not a 3x4 / 4x4 finite similarity (rotation times a positive scale, plus a translation).
+    """
+    if "applied_transform" not in data:
+        return None
+    bad = "'applied_transform' must be a 3x4 or 4x4 rotation (times a scale) and translation"
+    try:
+        A = np.asarray(data["applied_transform"], np.float64)
+    except (TypeError, ValueError):
+        raise InputError(where, bad) from None
+    if A.shape == (3, 4):
+        A = np.vstack([A, [0.0, 0.0, 0.0, 1.0]])
+    if A.shape != (4, 4) or not np.isfinite(A).all():
+        raise InputError(where, f"{bad}, got shape {list(A.shape)}")
+    M = A[:3, :3]
+    s2 = float(np.cbrt(np.linalg.det(M))) ** 2
+    if s2 <= 0 or np.abs(M.T @ M - s2 * np.eye(3)).max() > 1e-3 * s2 or not np.allclose(A[3], [0, 0, 0, 1]):
+        raise InputError(where, f"{bad} (a mirror or shear cannot map cameras)")
+    return np.linalg.inv(A)
+
+
+def undo_applied(c2w: np.ndarray, T: Optional[np.ndarray]) -> np.ndarray:
+    """[4, 4] OpenCV camera-to-world in the original frame from one in nerfstudio's saved frame (``T``: saved ->
+    original similarity, None = the same frame); the rotation stays a rotation."""
+    if T is None:
+        return c2w
+    out = T @ c2w
+    out[:3, :3] /= np.cbrt(np.linalg.det(T[:3, :3]))
+    return out
+
+
 def load(folder: Path) -> SourceScene:
     path = folder / CAMERA_FILE
     data = read_json(path)
+    T = original_from_saved(data, path)
     top = {k: v for k, v in data.items() if k != "frames"}
     views = []
     for frame in data["frames"]:
@@ -90,12 +134,15 @@ def load(folder: Path) -> SourceScene:
         if ("w" in meta and meta["w"] != w) or ("h" in meta and meta["h"] != h):
             raise InputError(img, f"image is {w}x{h} but {CAMERA_FILE} says {meta.get('w')}x{meta.get('h')}")
         K, dist = intrinsics(meta, w, h, path)
+        mask = frame_file(folder, frame, "mask_path", path)
         view = SourceView(
-            name=img.stem, K=K, c2w=frame_c2w(frame, path), width=w, height=h, image=img,
-            mask=find_mask(folder, img), normal=find_normal(folder, Path(img.name)), dist=dist, camera_file=path,
+            name=img.stem, K=K, c2w=undo_applied(frame_c2w(frame, path), T), width=w, height=h, image=img,
+            mask=mask or find_mask(folder, img), normal=find_normal(folder, Path(img.name)),
+            depth=frame_file(folder, frame, "depth_file_path", path), dist=dist, camera_file=path,
         )
         views.append(check_camera(view))
+    bounds = object_bounds(data, path)
     return SourceScene(
-        name=folder.name, format="ingp", root=str(folder), views=views, bounds=object_bounds(data, path),
-        gt_mesh=load_gt_mesh(folder),
+        name=folder.name, format="ingp", root=str(folder), views=views,
+        bounds=bounds if bounds is None or T is None else transform_bounds(T, bounds), gt_mesh=load_gt_mesh(folder),
     )

@@ -3,14 +3,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
 from stages.common import InputError
-from stages.scene.source import GL_TO_CV, inside_folder
-
-IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+from stages.scene.source import GL_TO_CV, IMAGE_SUFFIXES, inside_folder
 
 
 def read_json(path: Path) -> dict[str, Any]:
@@ -33,11 +31,23 @@ def frame_image(root: Path, frame: dict[str, Any], where: Path) -> Path:
     path = inside_folder(root, Path(frame["file_path"]), where.name)
     if path.is_file():
         return path
-    for ext in IMAGE_EXTS:
+    for ext in IMAGE_SUFFIXES:
         cand = path.with_name(path.name + ext)
         if cand.is_file():
             return cand
     raise InputError(path, f"missing image file (listed in {where.name})")
+
+
+def frame_file(root: Path, frame: dict[str, Any], key: str, where: Path) -> Optional[Path]:
+    """The file a frame's optional ``key`` (nerfstudio's ``mask_path``, ``depth_file_path``) names, or None."""
+    if key not in frame:
+        return None
+    if not isinstance(frame[key], str):
+        raise InputError(where, f"frame {frame.get('file_path')}: '{key}' must be a path string")
+    path = inside_folder(root, Path(frame[key]), where.name)
+    if not path.is_file():
+        raise InputError(path, f"missing file ('{key}' in {where.name})")
+    return path
 
 
 def frame_c2w(frame: dict[str, Any], where: Path) -> np.ndarray:
