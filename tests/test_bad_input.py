@@ -15,6 +15,7 @@ from typing import Callable, Optional
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from pipeline import errors
@@ -27,10 +28,9 @@ from stages.scene.writers import write_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 LUIGI = Path(sys.executable).with_name("luigi")
-FORMATS = ("dtu", "blender", "ingp", "colmap")
-# DTU / instant-ngp / COLMAP folders written from the demo have no split: hold views out so they are valid scenes.
-HOLD_OUT = {"dtu": ("--set", "scene.n_train=3"), "ingp": ("--set", "scene.n_train=3"),
-            "colmap": ("--set", "scene.n_train=3"), "blender": (), "demo": ()}
+FORMATS = ("dtu", "mobilebrick", "blender", "ingp", "llff", "colmap")
+# Folders written from the demo have no split except Blender's: hold views out so they are valid scenes.
+HOLD_OUT = {**{fmt: ("--set", "scene.n_train=3") for fmt in FORMATS}, "blender": (), "demo": ()}
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +112,41 @@ def colmap_image_pose(values: str) -> Callable[[Path], None]:
         path.write_text("\n".join(lines))
 
     return edit
+
+
+def colmap_cameras_only(src: Path) -> None:
+    """A binary model of which only cameras.bin is left."""
+    model = src / "sparse" / "0"
+    pycolmap.Reconstruction(str(model)).write_binary(str(model))
+    for p in model.iterdir():
+        if p.name != "cameras.bin":
+            p.unlink()
+
+
+def edit_llff(change: Callable[[np.ndarray], np.ndarray]) -> Callable[[Path], None]:
+    return lambda src: np.save(src / "poses_bounds.npy", change(np.load(src / "poses_bounds.npy")))
+
+
+def llff_scaled_rotation(rows: np.ndarray) -> np.ndarray:
+    rows[1, [0, 1, 2, 5, 6, 7, 10, 11, 12]] *= 1.3
+    return rows
+
+
+def llff_width(rows: np.ndarray) -> np.ndarray:
+    rows[:, 9] *= 2  # hwf's width of every row (row-major 3x5: h, w, f are entries 4, 9, 14)
+    return rows
+
+
+def with_exif_orientation(image: Path, orientation: int, suffix: str) -> None:
+    """Replace an image by one of the same stem, saved as ``suffix``, whose EXIF Orientation tag is ``orientation``."""
+    from PIL import Image
+
+    with Image.open(image) as im:
+        rgb = im.convert("RGB")
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    image.unlink()
+    rgb.save(image.with_suffix(suffix), exif=exif)
 
 
 def drop_focals(d: dict) -> None:
@@ -296,7 +331,68 @@ COLMAP_CASES = [
          lambda s: first(s, "images/*.png").write_bytes(first(s, "images/*.png").read_bytes()[:60])),
     Case("colmap-mask-size", "colmap", ("{src}/masks/", "mask is 3x3"),
          lambda s: cv2.imwrite(str(first(s, "masks/*.png")), np.zeros((3, 3), np.uint8))),
+    Case("colmap-cameras-bin-only", "colmap", ("{src}/sparse/0", "incomplete COLMAP model",
+                                               "cameras.bin without images.bin and points3D.bin"), colmap_cameras_only),
+    Case("colmap-exif-orientation", "colmap", ("{src}/images/", "EXIF orientation 3"),
+         lambda s: with_exif_orientation(first(s, "images/*.png"), 3, ".png")),
     Case("colmap-format-mismatch", "colmap", ("{src}", "not a dtu scene"), args=S("scene.format=dtu")),
+]
+
+MB = "{src}/pose/"
+MOBILEBRICK_CASES = [
+    Case("mobilebrick-missing-pose", "mobilebrick", (MB, "missing file", "intrinsic/ and pose/"),
+         lambda s: first(s, "pose/*.txt").unlink()),
+    Case("mobilebrick-pose-3x3", "mobilebrick", (MB, "expected a 4x4 matrix, got 3x3"),
+         lambda s: np.savetxt(first(s, "pose/*.txt"), np.eye(3))),
+    Case("mobilebrick-pose-non-rigid", "mobilebrick", (MB, "non-rigid pose"),
+         lambda s: np.savetxt(first(s, "pose/*.txt"), np.diag([1.3, 1.3, 1.3, 1.0]))),
+    Case("mobilebrick-pose-nan", "mobilebrick", (MB, "non-finite"),
+         lambda s: np.savetxt(first(s, "pose/*.txt"), np.full((4, 4), np.nan))),
+    Case("mobilebrick-intrinsic-garbage", "mobilebrick", ("{src}/intrinsic/", "unreadable matrix"),
+         lambda s: first(s, "intrinsic/*.txt").write_text("fx 0 cx\n0 fy cy\n0 0 1\n")),
+    Case("mobilebrick-intrinsic-skew", "mobilebrick", ("{src}/intrinsic/", "pinhole K"),
+         lambda s: np.savetxt(first(s, "intrinsic/*.txt"), [[40, 3, 16], [0, 40, 16], [0, 0, 1]])),
+    Case("mobilebrick-missing-mask", "mobilebrick", ("{src}/mask/", "missing mask of"),
+         lambda s: first(s, "mask/*.png").unlink()),
+    Case("mobilebrick-no-images", "mobilebrick", ("{src}/image", "no images"),
+         lambda s: [p.unlink() for p in s.glob("image/*")]),
+    Case("mobilebrick-gt-mesh-garbage", "mobilebrick", ("{src}/mesh/gt_mesh.ply",),
+         lambda s: (s / "mesh" / "gt_mesh.ply").write_text("ply\nbroken")),
+    Case("mobilebrick-exif-orientation", "mobilebrick", ("{src}/image/", ".jpg", "EXIF orientation 6"),
+         lambda s: with_exif_orientation(first(s, "image/*.png"), 6, ".jpg")),
+]
+
+LLFF = "{src}/poses_bounds.npy"
+LLFF_CASES = [
+    Case("llff-not-17-columns", "llff", (LLFF, "N x 17", "[5, 15]"), edit_llff(lambda r: r[:, :15])),
+    Case("llff-non-finite", "llff", (LLFF, "non-finite"), edit_llff(lambda r: r * np.nan)),
+    Case("llff-garbage", "llff", (LLFF, "unreadable camera file"),
+         lambda s: (s / "poses_bounds.npy").write_bytes(b"not numpy")),
+    Case("llff-image-count", "llff", ("{src}/images", "4 images but 5 cameras"),
+         lambda s: first(s, "images/*.png").unlink()),
+    Case("llff-no-image-folder", "llff", ("{src}/images", "images/ or images_<k>/"),
+         lambda s: shutil.rmtree(s / "images")),
+    Case("llff-size-mismatch", "llff", ("{src}/images/", "says 64x32", "uniformly scaled"), edit_llff(llff_width)),
+    Case("llff-non-rigid-pose", "llff", (LLFF, "non-rigid pose"), edit_llff(llff_scaled_rotation)),
+    Case("llff-mask-size", "llff", ("{src}/masks/", "mask is 3x3"),
+         lambda s: cv2.imwrite(str(first(s, "masks/*.png")), np.zeros((3, 3), np.uint8))),
+]
+
+NERFSTUDIO_CASES = [
+    Case("nerfstudio-applied-transform-shape", "ingp", (INGP, "'applied_transform' must be", "[3, 3]"),
+         lambda s: edit_json(s / INGP, lambda d: d.update(applied_transform=np.eye(3).tolist()))),
+    Case("nerfstudio-applied-transform-mirror", "ingp", (INGP, "'applied_transform'", "mirror"),
+         lambda s: edit_json(s / INGP, lambda d: d.update(applied_transform=np.diag([1.0, 1, -1, 1]).tolist()))),
+    Case("nerfstudio-applied-transform-text", "ingp", (INGP, "'applied_transform' must be"),
+         lambda s: edit_json(s / INGP, lambda d: d.update(applied_transform="identity"))),
+    Case("nerfstudio-mask-path-missing", "ingp", ("{src}/segm/none.png", "missing file ('mask_path' in transforms.json)"),
+         lambda s: edit_json(s / INGP, frame(1, mask_path="segm/none.png"))),
+    Case("nerfstudio-mask-path-number", "ingp", (INGP, "'mask_path' must be a path string"),
+         lambda s: edit_json(s / INGP, frame(0, mask_path=3))),
+    Case("nerfstudio-depth-outside", "ingp", ("outside the scene folder", "listed in transforms.json"),
+         lambda s: edit_json(s / INGP, frame(2, depth_file_path="../depth.npy"))),
+    Case("nerfstudio-depth-missing", "ingp", ("{src}/depth/0.png", "'depth_file_path'"),
+         lambda s: edit_json(s / INGP, frame(2, depth_file_path="depth/0.png"))),
 ]
 
 FOLDER_CASES = [
@@ -306,7 +402,8 @@ FOLDER_CASES = [
          args=("--config", "{tmp}/bad.yaml")),
 ]
 
-CASES = CONFIG_CASES + DTU_CASES + BLENDER_CASES + INGP_CASES + COLMAP_CASES + FOLDER_CASES
+CASES = (CONFIG_CASES + DTU_CASES + MOBILEBRICK_CASES + BLENDER_CASES + INGP_CASES + NERFSTUDIO_CASES + LLFF_CASES
+         + COLMAP_CASES + FOLDER_CASES)
 
 
 def make_scene(case: Case, sources: dict[str, Path], tmp_path: Path) -> str:

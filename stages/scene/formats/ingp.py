@@ -105,8 +105,9 @@ def original_from_saved(data: dict[str, Any], where: Path) -> Optional[np.ndarra
     if A.shape != (4, 4) or not np.isfinite(A).all():
         raise InputError(where, f"{bad}, got shape {list(A.shape)}")
     M = A[:3, :3]
-    s2 = float(np.cbrt(np.linalg.det(M))) ** 2
-    if s2 <= 0 or np.abs(M.T @ M - s2 * np.eye(3)).max() > 1e-3 * s2 or not np.allclose(A[3], [0, 0, 0, 1]):
+    det = float(np.linalg.det(M))
+    s2 = float(np.cbrt(det)) ** 2
+    if det <= 0 or np.abs(M.T @ M - s2 * np.eye(3)).max() > 1e-3 * s2 or not np.allclose(A[3], [0, 0, 0, 1]):
         raise InputError(where, f"{bad} (a mirror or shear cannot map cameras)")
     return np.linalg.inv(A)
 
