@@ -1,6 +1,8 @@
 # MobileBrick (10 training views, metric scale in metres): the paper's main benchmark.
-# Point it at a scene exported in the NeRF/Blender or COLMAP layout with masks.
+# --scene is one sequence folder as the dataset ships it: image/*.jpg, mask/*.png, intrinsic/*.txt (3x3 K),
+# pose/*.txt (4x4 camera-to-world, OpenCV), mesh/gt_mesh.ply (the ground truth Evaluate scores against).
 scene:
+  format: mobilebrick   # insist on the layout (a folder that is not a sequence is an error naming it)
   n_train: 10
   background: white
 evaluate:

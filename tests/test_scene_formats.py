@@ -3,6 +3,7 @@ same cameras, images, masks, normal priors and ground-truth mesh; distorted came
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -14,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from stages.common import InputError
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.model import Scene
-from stages.scene.normalize import transform_points
+from stages.scene.normalize import c2w_to_world, transform_points
 from stages.scene.prepare import run_prepare_scene
 from stages.scene.writers import write_colmap, write_scene
 
@@ -265,3 +266,135 @@ def test_ingp_scale_offset_bounds(scene_a: Scene, tmp_path: Path) -> None:
     assert result.normalisation == "format_bounds"
     assert np.allclose(b.to_world[:3, 3], (np.array([0.5, 0.5, 0.5]) - [0.5, 0.4, 0.3]) / 0.1)
     assert np.isclose(b.scale, 0.5 * np.sqrt(3) * 10 * 1.1)
+
+
+def look_at_cv(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """[4, 4] OpenCV camera-to-world (x right, y down, z forward) at ``eye`` looking at ``target``."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    c2w[:3, 3] = eye
+    return c2w
+
+
+def world_cameras(scene: Scene) -> list[np.ndarray]:
+    return [c2w_to_world(v.c2w, scene.to_world) for v in scene.views]
+
+
+def right_of(c2w: np.ndarray) -> np.ndarray:
+    """The horizontal direction to the right of an upright camera looking along its z axis (world z up)."""
+    r = np.cross(c2w[:3, 2], [0.0, 0.0, 1.0])
+    return r / np.linalg.norm(r)
+
+
+def test_llff_conventions_independent_of_writers(tmp_path: Path) -> None:
+    """Cameras known in OpenCV axes, encoded as LLFF [down, right, back | t | hwf] rows for full-resolution 160x120
+    images stored only as images_4/ (40x30): loading recovers the poses, the focal scaled by 1/4 and the masks."""
+    src = tmp_path / "src"
+    (src / "images_4").mkdir(parents=True)
+    (src / "masks").mkdir()
+    H, W, f = 120, 160, 200.0
+    eyes = [np.array([3.0, 0.0, 1.0]), np.array([0.0, 3.0, 1.5]), np.array([-2.0, -2.0, 0.5])]
+    poses = [look_at_cv(e, np.array([0.0, 0.0, 0.3])) for e in eyes]
+    rows = []
+    for i, c2w in enumerate(poses):
+        down, right, back = c2w[:3, 1], c2w[:3, 0], -c2w[:3, 2]
+        P = np.stack([down, right, back, c2w[:3, 3], [H, W, f]], 1)  # [3, 5]
+        rows.append(np.concatenate([P.ravel(), [0.5, 6.0]]))
+        cv2.imwrite(str(src / "images_4" / f"IMG_{i}.JPG"), np.full((30, 40, 3), 40 * i, np.uint8))
+        mask = np.zeros((30, 40), np.uint8)
+        mask[10:20, 15:25] = 255
+        cv2.imwrite(str(src / "masks" / f"IMG_{i}.png"), mask)
+    np.save(src / "poses_bounds.npy", np.array(rows))
+    (src / "sparse" / "0").mkdir(parents=True)  # LLFF folders ship the COLMAP model too: poses_bounds.npy wins
+    (src / "sparse" / "0" / "cameras.txt").write_text("")
+    scene = prepare(src, tmp_path / "out", background="none")
+    assert scene.format == "llff" and [v.name for v in scene.views] == ["IMG_0", "IMG_1", "IMG_2"]
+    for view, c2w, got in zip(scene.views, poses, world_cameras(scene)):
+        assert np.allclose(got, c2w, atol=1e-9)
+        assert np.allclose(view.K, [[50, 0, 20], [0, 50, 15], [0, 0, 1]])
+        assert view.load_mask()[15, 20] and not view.load_mask()[0, 0]
+        # semantics without the encoding: a point ahead lands at the centre, right of it to the right, down below
+        pts = c2w[:3, 3] + np.stack([2 * c2w[:3, 2], 2 * c2w[:3, 2] + 0.1 * right_of(c2w),
+                                     2 * c2w[:3, 2] + 0.1 * np.array([0, 0, -1.0])])
+        uv, z = view.project(transform_points(np.linalg.inv(scene.to_world), pts))
+        assert np.all(z > 0) and np.allclose(uv[0], [20, 15]) and uv[1, 0] > 20 and uv[2, 1] > 15
+
+
+def test_mobilebrick_layout_independent_of_writers(tmp_path: Path) -> None:
+    """A sequence as the dataset ships it: .jpg images, OpenCV K (pixel centres on integers) and camera-to-world
+    poses as text, masks, mesh/gt_mesh.ply in metres, plus files the loader ignores; the GT mesh reaches the
+    prepared scene (Evaluate's ground truth) in the normalised frame."""
+    src = tmp_path / "seq"
+    for sub in ("image", "intrinsic", "pose", "mask", "mesh", "arkit_depth"):
+        (src / sub).mkdir(parents=True)
+    K = np.array([[45.0, 0, 19.5], [0, 46.0, 14.5], [0, 0, 1]])
+    box = trimesh.creation.box(extents=(0.1, 0.08, 0.05))  # a 10 cm brick at the origin
+    box.export(src / "mesh" / "gt_mesh.ply")
+    poses = [look_at_cv(np.array([0.4 * np.cos(a), 0.4 * np.sin(a), 0.2]), np.zeros(3)) for a in (0.0, 0.7, 1.4)]
+    for i, c2w in enumerate(poses):
+        name = f"{i:06d}"
+        cv2.imwrite(str(src / "image" / f"{name}.jpg"), np.full((30, 40, 3), 128, np.uint8))
+        np.savetxt(src / "intrinsic" / f"{name}.txt", K)
+        np.savetxt(src / "pose" / f"{name}.txt", c2w)
+        w2c = np.linalg.inv(c2w)
+        uv = (box.vertices @ w2c[:3, :3].T + w2c[:3, 3]) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]  # OpenCV pixels (centres on integers)
+        mask = np.zeros((30, 40), np.uint8)
+        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(uv).astype(np.int32)), 255)
+        cv2.imwrite(str(src / "mask" / f"{name}.png"), mask)
+        cv2.imwrite(str(src / "arkit_depth" / f"{name}.png"), np.zeros((30, 40), np.uint16))
+    np.savez(src / "cameras.npz", world_mat_0=np.eye(4))  # NeuS-format copy of the cameras: not read
+    scene = prepare(src, tmp_path / "out")
+    assert scene.format == "mobilebrick" and len(scene.views) == 3
+    for view, c2w, got in zip(scene.views, poses, world_cameras(scene)):
+        assert np.allclose(got, c2w, atol=1e-9)
+        assert np.allclose(view.K, K + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    gt = trimesh.load(scene.gt_mesh, process=False)
+    assert np.allclose(transform_points(scene.to_world, np.asarray(gt.vertices)), box.vertices, atol=1e-9)
+    assert np.linalg.norm(gt.vertices, axis=1).max() < 1.0
+
+
+def test_mobilebrick_preset_names_the_format() -> None:
+    from pipeline.config import load_config
+
+    cfg = load_config(str(Path(__file__).resolve().parent.parent / "configs" / "mobilebrick.yaml"))
+    assert cfg["scene"]["format"] == "mobilebrick" and cfg["scene"]["n_train"] == 10
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.0])
+def test_nerfstudio_extras(scene_a: Scene, tmp_path: Path, scale: float) -> None:
+    """nerfstudio's applied_transform (original -> saved coordinates) is undone, so the world frame is the original
+    one; mask_path gives the masks; depth_file_path is copied into the prepared scene and recorded."""
+    plain = write_scene(scene_a, tmp_path / "plain", "ingp")
+    for p in (plain / "images").iterdir():  # drop alpha: the masks come from mask_path only
+        cv2.imwrite(str(p), cv2.imread(str(p), cv2.IMREAD_COLOR))
+    A = np.eye(4)
+    A[:3, :3] = scale * np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])  # nerfstudio's legacy COLMAP transform
+    A[:3, 3] = [0.3, -0.2, 0.5]
+    ns = tmp_path / "ns"
+    shutil.copytree(plain, ns)
+    (ns / "segm").mkdir()
+    (ns / "depth").mkdir()
+    data = json.loads((ns / "transforms.json").read_text())
+    for fr, view in zip(data["frames"], scene_a.train_views + scene_a.test_views):
+        saved = A @ np.array(fr["transform_matrix"])  # the frame's camera in the saved coordinates ...
+        saved[:3, :3] /= scale  # ... with a rotation as its orientation
+        fr["transform_matrix"] = saved.tolist()
+        shutil.copyfile(view.mask, ns / "segm" / f"{view.name}.png")
+        fr["mask_path"] = f"segm/{view.name}.png"
+        np.save(ns / "depth" / f"{view.name}.npy", np.full((view.height, view.width), 1000 + len(fr), np.uint16))
+        fr["depth_file_path"] = f"depth/{view.name}.npy"
+    data["applied_transform"] = A[:3].tolist()
+    (ns / "transforms.json").write_text(json.dumps(data))
+    a, b = prepare(plain, tmp_path / "a"), prepare(ns, tmp_path / "b")
+    assert not any(v.mask for v in a.views) and all(v.mask for v in b.views)
+    assert np.allclose(world_cameras(a), world_cameras(b), atol=1e-9)  # the frame of the data before the transform
+    for va, vb in zip(scene_a.train_views + scene_a.test_views, b.train_views + b.test_views):
+        assert (va.load_mask() == vb.load_mask()).mean() > 0.99
+        assert vb.depth == b.root / "depths" / f"{vb.name}.npy"
+        assert np.array_equal(np.load(vb.depth), np.load(ns / "depth" / f"{vb.name}.npy"))
+    assert json.loads((b.root / "scene.json").read_text())["views"][0]["depth"].startswith("depths/")
