@@ -34,7 +34,8 @@ def _cached_config(config: str, overrides: str) -> dict[str, Any]:
 class PipelineTask(luigi.Task):
     """Parameters shared by every task of the workflow."""
 
-    scene = luigi.Parameter(description="built-in scene name ('demo') or a scene folder (DTU, Blender, ingp, COLMAP)")
+    scene = luigi.Parameter(description="built-in scene name ('demo') or a scene folder (DTU, MobileBrick, Blender, "
+                                        "instant-ngp / nerfstudio, LLFF, COLMAP)")
     config = luigi.Parameter(default="", description="comma-separated YAML files merged over configs/default.yaml")
     set = luigi.Parameter(default="", description="overrides 'a.b=1 c.d=[1,2]' (whitespace-separated key=value)")
     workdir = luigi.Parameter(default=DEFAULT_WORKDIR, description="artifact root (env SURFACESPLAT_WORKDIR)")
