@@ -2,8 +2,8 @@
 
 Steps: load + validate the source, select train / test views, decode every selected view into memory (undistort,
 downscale, composite on the background), normalise coordinates so the object is inside the unit sphere, then write
-``images/``, ``masks/``, ``normals/``, ``depths/`` (copied as they are), ``gt_mesh.ply`` and ``scene.json``. Every input error is raised before the
-first file is written.
+``images/``, ``masks/``, ``normals/``, ``depths/`` (copied as they are), ``gt_mesh.ply`` and ``scene.json``. Every
+input error is raised before the first file is written.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress, track, write_image
+from stages.common import InputError, ProgressFn, WriteError, no_progress, track, write_image
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import make_demo_scene
 from stages.scene.fingerprint import DEMO
@@ -230,8 +230,10 @@ def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View
     mask = normal = depth = None
     if d.source.depth is not None:
         depth = out_dir / "depths" / f"{name}{d.source.depth.suffix}"
-        depth.parent.mkdir(exist_ok=True)
-        shutil.copyfile(d.source.depth, depth)
+        try:
+            shutil.copyfile(d.source.depth, depth)
+        except OSError as e:
+            raise WriteError(depth, f"could not be written ({e.strerror})") from e
     if d.mask is not None:
         mask = out_dir / "masks" / f"{name}.png"
         write_image(mask, d.mask)
@@ -300,7 +302,8 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
     splits = ["train"] * len(loaded.train) + ["test"] * len(loaded.test)
     progress(0.85, "writing scene")
     for sub, needed in (("images", True), ("masks", any(d.mask is not None for d in decoded)),
-                        ("normals", any(d.normal is not None for d in decoded))):
+                        ("normals", any(d.normal is not None for d in decoded)),
+                        ("depths", any(d.source.depth is not None for d in decoded))):
         if needed:
             (out_dir / sub).mkdir(parents=True, exist_ok=True)
     views = [write_view(d, split, T, out_dir) for d, split in zip(decoded, splits)]

@@ -16,8 +16,8 @@ nerfstudio's extras: ``mask_path`` is the view's mask (white = object, like ``ma
 ``masks/``); ``depth_file_path`` is copied into the prepared scene and recorded on the view (no stage reads it yet);
 ``applied_transform`` is nerfstudio's map from the original data's coordinates (e.g. the COLMAP model's) to the
 coordinates the file's poses are saved in (``ns-process-data`` writes it), so it is undone: the world frame is the
-original capture's, and ``gt_mesh.ply``, ``aabb`` / ``scale`` / ``offset`` results and exports are in that frame
-(``aabb`` / ``scale`` / ``offset`` are read in the saved coordinates and mapped back with the poses).
+original capture's; ``gt_mesh.ply``, results and exports are in that frame, while ``aabb`` / ``scale`` / ``offset``
+are read in the saved coordinates and mapped back like the poses. nerfstudio's ``applied_scale`` is not read.
 """
 from __future__ import annotations
 
