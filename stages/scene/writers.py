@@ -92,8 +92,8 @@ def write_dtu(scene: Scene, folder: Path) -> Path:
 
 
 def write_mobilebrick(scene: Scene, folder: Path) -> Path:
-    """MobileBrick: ``image/<name>.png`` (lossless; the dataset's own are .jpg), ``intrinsic/`` and ``pose/`` text matrices (OpenCV), ``mask/``,
-    ``mesh/gt_mesh.ply``."""
+    """MobileBrick: ``image/<name>.png`` (lossless; the dataset's own are .jpg), ``intrinsic/`` and ``pose/`` text
+    matrices (OpenCV), ``mask/``, ``mesh/gt_mesh.ply``."""
     for view in _ordered(scene):
         for sub in ("image", "intrinsic", "pose"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
