@@ -9,7 +9,8 @@ scene:                  # PrepareScene: loading and normalising the source scene
   format: auto          # auto | dtu | blender | ingp | colmap — source layout; auto detects it
   train_views: null     # list of view indices for training (e.g. DTU 3-view [25, 22, 28]); null = by n_train / all
   n_train: null         # number of training views chosen evenly when train_views is null; null = all non-test views
-  test_views: null      # list of held-out view indices; null = the format's test split, else views not used for training
+  test_views: null      # list of held-out view indices ([] = none); null = the format's test split, else views not used for training
+  holdout_every: 8      # no test split and neither train_views nor n_train: hold out views 0, 8, 16, ... (LLFF / 3DGS); 0 = none
   n_test: null          # cap on the number of held-out views (evenly spaced); null = all
   downscale: 1          # integer image downscale factor (K scaled with it)
   background: white     # white | black | none — composite images over this colour where a mask/alpha exists

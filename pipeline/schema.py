@@ -44,6 +44,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "scene.n_train": (2, None),  # SurfaceSplat needs at least two training views
     "scene.n_test": (0, None),
     "scene.*_views": (0, None),  # view indices
+    "scene.holdout_every": (0, None),  # 0 = no held-out views by default
     "demo.n_train": (2, None),
     "demo.n_test": (0, None),
     "sparse.max_image_size": (16, None),

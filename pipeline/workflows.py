@@ -64,7 +64,8 @@ class Evaluate(SceneStage):
         if self.sources()[1] is not None and scene.n_test() == 0:  # type: ignore[attr-defined]
             raise InputError(scene.scene if scene.is_builtin_scene else Path(scene.scene).resolve(),
                              f"no held-out view to evaluate the {self.method} renders on: hold views out with "
-                             "scene.test_views or scene.n_train (or use a format with a test split)")
+                             "scene.test_views, scene.n_train or scene.holdout_every (or use a format with a test "
+                             "split)")
 
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()

@@ -492,7 +492,8 @@ def run_report(
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
         f"<title>SurfaceSplat report: {html.escape(scene.name)}</title><style>{CSS}</style></head><body>"
         f"<h1>SurfaceSplat report: {html.escape(scene.name)}</h1>"
-        f"<p class='meta'>{len(scene.train_views)} training views, {len(scene.test_views)} held-out views, "
+        f"<p class='meta'>{len(scene.train_views)} training views, {len(scene.test_views)} held-out views"
+        f"{held_out_note(scene)}, "
         f"format {html.escape(scene.format or '?')}, source {html.escape(scene.source or str(scene.root))}</p>"
         f"<h2>Metrics</h2>{metrics_section(entries, rows, columns)}"
         f"<h2>Training curves</h2>{curves}<h2>Held-out views</h2>{views}<h2>Meshes</h2>{meshes}"
@@ -513,6 +514,11 @@ def run_report(
     )
 
 
+def held_out_note(scene: Scene) -> str:
+    """`` (held out: <why>)`` from the prepared scene, or nothing when it does not say."""
+    return f" (held out: {html.escape(scene.held_out, quote=False)})" if scene.held_out else ""
+
+
 def write_summary(
     out_dir: Path,
     scene: Scene,
@@ -522,7 +528,9 @@ def write_summary(
     missing: list[str],
 ) -> Path:
     """``summary.md``: the metrics table in markdown, the input artifacts of each entry and the report's files."""
-    lines = [f"# SurfaceSplat report: {scene.name}", ""]
+    lines = [f"# SurfaceSplat report: {scene.name}", "",
+             f"{len(scene.train_views)} training views, {len(scene.test_views)} held-out views{held_out_note(scene)}",
+             ""]
     if columns:
         lines += ["| method | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
         lines += [f"| {e.label} | " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for e, r in zip(entries, rows)]

@@ -206,7 +206,8 @@ DTU_CASES = [
     Case("dtu-view-out-of-range", "dtu", ("{src}", "view index 9 out of range"), args=S("scene.train_views=[0,9]")),
     Case("dtu-train-test-overlap", "dtu", ("{src}", "both"), args=(*S("scene.train_views=[0,1]"),
                                                                   *S("scene.test_views=[1,2]"))),
-    Case("dtu-no-held-out-view", "dtu", ("{src}", "no held-out view"), args=S("scene.n_train=null")),
+    Case("dtu-no-held-out-view", "dtu", ("{src}", "no held-out view"),
+         args=(*S("scene.n_train=null"), *S("scene.test_views=[]"))),
     Case("dtu-format-mismatch", "dtu", ("{src}", "not a blender scene"), args=S("scene.format=blender")),
 ]
 

@@ -27,7 +27,8 @@ def make_scene(root: Path, n_test: int = 3, size: int = 32) -> Scene:
         cv2.imwrite(str(image), np.full((size, size, 3), 40 * i, np.uint8))
         views.append(View(f"{i:03d}", K, c2w, size, size, image, split="train" if i < 2 else "test"))
     trimesh.creation.icosphere(2, radius=0.5).export(root / "gt_mesh.ply")
-    scene = Scene("toy", root, views, np.array([[-1.0, -1, -1], [1, 1, 1]]), gt_mesh=root / "gt_mesh.ply")
+    scene = Scene("toy", root, views, np.array([[-1.0, -1, -1], [1, 1, 1]]), gt_mesh=root / "gt_mesh.ply",
+                  held_out="the format's test split")
     scene.save()
     return scene
 
@@ -102,6 +103,8 @@ def test_report_full(tmp_path):
     assert mesh_png.shape == (240, 240, 3) and (mesh_png < 250).any() and (mesh_png == 255).any()
     summary = (out / "summary.md").read_text()
     assert "| method | chamfer |" in summary and "| cycle 2 | 0.0101 |" in summary and "index.html" in summary
+    assert "2 training views, 3 held-out views (held out: the format's test split)" in summary
+    assert "3 held-out views (held out: the format's test split)" in page
     assert result.metrics[0] == "chamfer" and "psnr_f" not in result.metrics
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -16,7 +17,7 @@ from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import make_demo_scene, mug_mesh
 from stages.scene.fingerprint import fingerprint_source
 from stages.scene.model import Scene
-from stages.scene.prepare import run_prepare_scene, select_views
+from stages.scene.prepare import holdout_rule, run_prepare_scene, select_views
 from stages.scene.writers import write_scene
 
 DEMO = DemoSceneConfig(resolution=33, n_train=4, n_test=3, seed=2)
@@ -67,6 +68,39 @@ def test_format_split_is_used_by_default() -> None:
     assert train == [0, 3] and test == [4]
     train, test = select_views(src, SceneConfig(train_views=(0, 4)))  # a test-split view used for training
     assert train == [0, 4] and test == [5, 6]
+
+
+def test_no_split_holds_out_every_kth_view_and_never_trains_on_it() -> None:
+    src = make_demo_scene(DEMO)
+    for v in src.views:  # a format without a test split (DTU, instant-ngp, Blender train only)
+        v.split = None
+    everything = list(range(len(src.views)))
+    assert select_views(src, SceneConfig()) == ([1, 2, 3, 4, 5, 6], [0])  # every 8th of 7 views: view 0
+    assert select_views(src, SceneConfig(holdout_every=3)) == ([1, 2, 4, 5], [0, 3, 6])
+    assert select_views(src, SceneConfig(holdout_every=0)) == (everything, [])
+    assert select_views(src, SceneConfig(test_views=())) == (everything, [])  # explicit: no held-out views
+    train, test = select_views(src, SceneConfig(n_train=3))  # a training selection holds out the rest, as before
+    assert train == [0, 3, 6] and test == [1, 2, 4, 5]
+    assert select_views(src, SceneConfig(holdout_every=3, n_test=2)) == ([1, 2, 4, 5], [0, 6])
+    assert holdout_rule(src, SceneConfig()) == "every 8th view (scene.holdout_every=8): no test split"
+    assert holdout_rule(src, SceneConfig(holdout_every=2)).startswith("every 2nd view")
+    assert holdout_rule(src, SceneConfig(test_views=())) == "none (scene.test_views: [])"
+    assert holdout_rule(make_demo_scene(DEMO), SceneConfig()) == "the format's test split"
+    two = replace(src, views=src.views[:2])  # holding one out would leave one view to train on: none held out
+    assert select_views(two, SceneConfig()) == ([0, 1], [])
+    assert holdout_rule(two, SceneConfig()).startswith("none: every 8th view (scene.holdout_every=8) would leave")
+    assert select_views(src, SceneConfig(holdout_every=1)) == (everything, [])
+
+
+def test_prepared_scene_records_and_logs_why_views_are_held_out(dtu_src: Path, tmp_path: Path,
+                                                                caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="stages"):
+        s = prepare(dtu_src, tmp_path / "out")
+    assert [v.name for v in s.test_views] == ["000000"] and "000000" not in {v.name for v in s.train_views}
+    assert s.held_out == "every 8th view (scene.holdout_every=8): no test split"
+    lines = [r.getMessage() for r in caplog.records if "held out" in r.getMessage()]
+    assert lines == [f"{s.name}: 1 of 7 views held out (000000): every 8th view (scene.holdout_every=8): no test split"]
+    assert prepare(dtu_src, tmp_path / "none", test_views=()).test_views == []
 
 
 # -- downscaling and compositing ------------------------------------------------------------------------------------

@@ -223,8 +223,8 @@ def test_dtu_conventions_independent_of_writers(tmp_path: Path) -> None:
     assert np.allclose(scene.to_world, S)
     x_norm = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 3))
     x_world = transform_points(S, x_norm)
-    for i, view in enumerate(scene.views):
-        uvw = np.c_[x_world, np.ones(20)] @ cams[f"world_mat_{i}"][:3].T
+    for view in scene.views:  # the view named 000 is world_mat_0 (the split puts view 0 last: held out)
+        uvw = np.c_[x_world, np.ones(20)] @ cams[f"world_mat_{int(view.name)}"][:3].T
         assert np.allclose(view.project(x_norm)[0], uvw[:, :2] / uvw[:, 2:] + 0.5)
 
 

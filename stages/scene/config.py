@@ -15,7 +15,8 @@ class SceneConfig:
     format: SceneFormat = "auto"  # source layout; auto detects it from the folder's files
     train_views: Optional[tuple[int, ...]] = None  # view indices for training (e.g. DTU 3-view (25, 22, 28)); None = by n_train / all
     n_train: Optional[int] = None  # number of training views chosen evenly when train_views is None; None = all non-test views
-    test_views: Optional[tuple[int, ...]] = None  # held-out view indices; None = the format's test split / views not used for training
+    test_views: Optional[tuple[int, ...]] = None  # held-out view indices ([] = none); None = test split / views not trained on / holdout_every
+    holdout_every: int = 8  # no test split, no train_views / n_train: hold out views 0, k, 2k... (LLFF, 3DGS); 0 = none
     n_test: Optional[int] = None  # cap on the number of held-out views (evenly spaced); None = all
     downscale: int = 1  # integer image downscale factor (K is scaled with it)
     background: Background = "white"  # composite images over this colour where a mask / alpha exists; none keeps them

@@ -111,6 +111,7 @@ class Scene:
     gt_mesh: Optional[Path] = None  # ground-truth mesh in normalised coordinates, if known
     source: str = ""  # where the scene came from (folder or generator)
     format: str = ""  # source format name
+    held_out: str = ""  # why the test views are held out, e.g. "every 8th view (scene.holdout_every=8): no test split"
 
     def split(self, split: Split) -> list[View]:
         return [v for v in self.views if v.split == split]
@@ -149,6 +150,7 @@ class Scene:
             "bbox": self.bbox.tolist(),
             "to_world": np.asarray(self.to_world).tolist(),
             "gt_mesh": rel(self.gt_mesh),
+            "held_out": self.held_out,
             "views": [
                 {
                     "name": v.name,
@@ -204,4 +206,5 @@ class Scene:
             gt_mesh=ab(data.get("gt_mesh")),
             source=data.get("source", ""),
             format=data.get("format", ""),
+            held_out=data.get("held_out", ""),
         )

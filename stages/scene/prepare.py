@@ -32,6 +32,7 @@ from stages.scene.source import SourceScene, SourceView, read_mask, read_normal,
 
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
 MIN_TRAIN = 2  # training views a reconstruction needs
+MAX_NAMES_LOGGED = 8  # held-out view names the log line lists
 
 
 @dataclass
@@ -49,6 +50,7 @@ class PrepareResult:
     has_normals: bool  # every selected view has a normal prior
     has_gt_mesh: bool  # a ground-truth mesh was written
     normalisation: str  # how the unit sphere was found: format / visual_hull / format_bounds / sparse_points / cameras
+    held_out: str  # why the held-out views are held out, e.g. "every 8th view (scene.holdout_every=8): no test split"
     scale: float  # world length of one normalised unit
     bbox: list[list[float]]  # [2, 3] object bounds in normalised coordinates
     seconds: float  # wall time
@@ -86,15 +88,53 @@ def checked_indices(indices: Sequence[int], n: int, key: str, where: str) -> lis
     return out
 
 
+def ordinal(k: int) -> str:
+    """``1st``, ``2nd``, ``3rd``, ``8th``, ``11th``, ``22nd``, ..."""
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
+def every_kth(src: SourceScene, cfg: SceneConfig) -> Optional[list[int]]:
+    """Views 0, k, 2k, ... (k = ``holdout_every``) when they are the held-out views: nothing else names or leaves any
+    out (no ``test_views``, no test split, neither ``train_views`` nor ``n_train``), k > 0, and at least
+    ``MIN_TRAIN`` views stay for training; else None."""
+    if cfg.test_views is not None or src.has_split or cfg.train_views is not None or cfg.n_train is not None:
+        return None
+    held = list(range(0, len(src.views), cfg.holdout_every)) if cfg.holdout_every > 0 else []
+    return held if held and len(src.views) - len(held) >= MIN_TRAIN else None
+
+
+def holdout_rule(src: SourceScene, cfg: SceneConfig) -> str:
+    """Why the held-out views are the ones ``select_views`` holds out (logged, and ``held_out`` in scene.json)."""
+    if cfg.test_views is not None:
+        return "the views of scene.test_views" if cfg.test_views else "none (scene.test_views: [])"
+    if src.has_split:
+        return "the format's test split"
+    if cfg.train_views is not None or cfg.n_train is not None:
+        return "the views not chosen for training (scene.train_views / scene.n_train)"
+    k = cfg.holdout_every
+    if k == 0:
+        return "none (scene.holdout_every=0)"
+    if every_kth(src, cfg) is None:
+        return (f"none: every {ordinal(k)} view (scene.holdout_every={k}) would leave fewer than {MIN_TRAIN} of "
+                f"{len(src.views)} views for training")
+    return f"every {ordinal(k)} view (scene.holdout_every={k}): no test split"
+
+
 def select_views(src: SourceScene, cfg: SceneConfig) -> tuple[list[int], list[int]]:
     """Indices of the training and held-out views (train in the order given).
 
     Training: ``train_views``, else ``n_train`` evenly spaced among the format's training split (or among the views
-    not held out), else all of those. Held out: ``test_views``, else the format's test split, else every view not used
-    for training; capped at ``n_test`` evenly spaced views.
+    not held out), else all of those. Held out: ``test_views`` (``[]``: none), else the format's test split, else
+    every view not used for training; when that would be none (no split, no ``train_views`` / ``n_train``), views
+    0, k, 2k, ... for k = ``holdout_every`` (the LLFF / 3DGS convention; 0, or fewer than ``MIN_TRAIN`` views left
+    to train on: none, ``every_kth``). Capped at ``n_test`` evenly spaced views. A held-out view is never a training
+    view.
     """
     n, where = len(src.views), src.root
     test = None if cfg.test_views is None else checked_indices(cfg.test_views, n, "test_views", where)
+    held = every_kth(src, cfg)
+    test = held if held is not None else test
     if cfg.train_views is not None:
         train = checked_indices(cfg.train_views, n, "train_views", where)
     else:
@@ -249,6 +289,7 @@ class LoadedScene:
     to_world: np.ndarray  # [4, 4] normalised -> source world similarity
     bbox: np.ndarray  # [2, 3] object bounds in normalised coordinates
     normalisation: str  # how the unit sphere was found (see ``normalisation``)
+    held_out: str  # why the held-out views are held out (``holdout_rule``)
     seconds: float  # wall time of loading
 
 
@@ -282,7 +323,7 @@ def load_scene(
     if not (np.isfinite(T).all() and np.isfinite(bbox).all() and np.all(bbox[1] > bbox[0])):
         raise InputError(src.root, f"non-finite or empty object bounds ({method}): check the cameras and bounds")
     return LoadedScene(src=src, train=train, test=test, to_world=T, bbox=bbox, normalisation=method,
-                       seconds=time.time() - t0)
+                       held_out=holdout_rule(src, cfg), seconds=time.time() - t0)
 
 
 def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, out_dir: Path,
@@ -310,7 +351,7 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
     scene = Scene(
         name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
         background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
-        gt_mesh=gt_mesh, source=str(source), format=src.format,
+        gt_mesh=gt_mesh, source=str(source), format=src.format, held_out=loaded.held_out,
     )
     scene.save()
     progress(1.0, "scene prepared")
@@ -320,11 +361,16 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
         name=src.name, format=src.format, n_train=n_train, n_test=len(loaded.test), width=first.width,
         height=first.height, train_names=[v.name for v in views[:n_train]],
         has_masks=all(d.mask is not None for d in decoded), has_normals=all(v.normal is not None for v in views),
-        has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
+        has_gt_mesh=gt_mesh is not None, normalisation=method, held_out=loaded.held_out, scale=scene.scale,
+        bbox=bbox.tolist(),
         seconds=round(loaded.seconds + time.time() - t0, 3),
     )
     logger.info("prepared %s (%s): %d train / %d test views, %dx%d, %s normalisation, %.1f s", result.name,
                 result.format, result.n_train, result.n_test, result.width, result.height, method, result.seconds)
+    names = [d.source.name for d in loaded.test]
+    shown = ", ".join(names[:MAX_NAMES_LOGGED]) + (", ..." if len(names) > MAX_NAMES_LOGGED else "")
+    logger.info("%s: %d of %d views held out%s: %s", result.name, len(names), len(src.views),
+                f" ({shown})" if names else "", loaded.held_out)
     return result
 
 
