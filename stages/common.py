@@ -45,12 +45,13 @@ class WriteError(OSError):
         super().__init__(f"{self.path}: {problem}")
 
 
-def write_image(path: Any, image: Any) -> None:
-    """``cv2.imwrite`` that raises ``WriteError`` naming the file when OpenCV could not write it."""
+def write_image(path: Any, image: Any, params: Sequence[int] = ()) -> None:
+    """``cv2.imwrite`` (format from the suffix, ``params`` such as ``(cv2.IMWRITE_JPEG_QUALITY, 95)``) that raises
+    ``WriteError`` naming the file when OpenCV could not write it."""
     import cv2
 
     try:
-        ok = cv2.imwrite(str(path), image)
+        ok = cv2.imwrite(str(path), image, list(params))
     except cv2.error as e:
         raise WriteError(path, f"could not be written ({' '.join(str(e).split())})") from e
     if not ok:

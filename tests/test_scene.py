@@ -103,6 +103,61 @@ def test_prepared_scene_records_and_logs_why_views_are_held_out(dtu_src: Path, t
     assert prepare(dtu_src, tmp_path / "none", test_views=()).test_views == []
 
 
+# -- image encoding -------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def jpeg_src(demo_scene: Scene, tmp_path_factory) -> Path:
+    """The demo as a COLMAP folder of JPEG images (masks stay PNG files beside them)."""
+    src = write_scene(demo_scene, tmp_path_factory.mktemp("jpeg") / "src", "colmap")
+    for png in (src / "images").glob("*.png"):
+        cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        png.unlink()
+    images = src / "sparse" / "0" / "images.txt"
+    images.write_text(images.read_text().replace(".png", ".jpg"))
+    return src
+
+
+def test_jpeg_stays_jpeg_with_its_bytes_when_nothing_changes(jpeg_src: Path, tmp_path: Path) -> None:
+    s = prepare(jpeg_src, tmp_path / "out", background="none")  # masks, but nothing composited on them
+    for v in s.views:
+        assert v.image.suffix == ".jpg" and v.mask.suffix == ".png"
+        assert v.image.read_bytes() == (jpeg_src / "images" / f"{v.name}.jpg").read_bytes()
+    assert not list((tmp_path / "out" / "images").glob("*.png"))
+
+
+def test_jpeg_changed_is_reencoded_as_jpeg(jpeg_src: Path, tmp_path: Path) -> None:
+    s = prepare(jpeg_src, tmp_path / "out", background="none", downscale=2)
+    for v in s.views:
+        source = cv2.imread(str(jpeg_src / "images" / f"{v.name}.jpg")).astype(np.float32)
+        expect = cv2.resize(source[:32, :32], (16, 16), interpolation=cv2.INTER_AREA)
+        assert v.image.suffix == ".jpg" and np.abs(v.load_rgb() * 255 - expect[..., ::-1]).mean() < 6.0  # JPEG at 16 px
+    composited = prepare(jpeg_src, tmp_path / "white")  # composited on white where the masks say background
+    assert all(v.image.suffix == ".jpg" for v in composited.views)
+    assert composited.views[0].image.read_bytes() != (jpeg_src / "images" / f"{composited.views[0].name}.jpg").read_bytes()
+
+
+def test_exif_rotated_jpeg_is_reencoded_without_the_rotation(jpeg_src: Path, tmp_path: Path) -> None:
+    """OpenCV's IMREAD_COLOR applies EXIF orientation, the cameras do not: such a JPEG is written without it."""
+    from PIL import Image
+
+    src = tmp_path / "src"
+    shutil.copytree(jpeg_src, src)
+    victim = next((src / "images").glob("*.jpg"))
+    with Image.open(victim) as im:
+        exif = im.getexif()
+        exif[0x0112] = 6  # "rotate 90 degrees clockwise to display"
+        im.save(victim, exif=exif, quality=95)
+    stored = cv2.imread(str(victim), cv2.IMREAD_UNCHANGED)
+    s = prepare(src, tmp_path / "out", background="none")
+    (view,) = [v for v in s.views if v.name == victim.stem]
+    assert view.image.suffix == ".jpg" and view.image.read_bytes() != victim.read_bytes()
+    assert np.abs(view.load_rgb() * 255 - stored[..., ::-1]).mean() < 3.0  # the stored pixels, not rotated
+
+
+def test_png_sources_stay_png(demo_scene: Scene, dtu_src: Path, tmp_path: Path) -> None:
+    assert all(v.image.suffix == ".png" for v in demo_scene.views)
+    assert all(v.image.suffix == ".png" for v in prepare(dtu_src, tmp_path / "out").views)
+
+
 # -- downscaling and compositing ------------------------------------------------------------------------------------
 def test_downscale_scales_K_exactly(dtu_src: Path, tmp_path: Path) -> None:
     full = prepare(dtu_src, tmp_path / "full")

@@ -4,7 +4,8 @@ Loaders (``stages.scene.loaders``) turn DTU/NeuS, NeRF-Blender, instant-ngp and 
 synthetic scenes) into this canonical layout, validated once, so no other stage knows about source formats::
 
     scene.json          cameras, split, bounds, normalisation (this module)
-    images/<name>.png   RGB, already downscaled and composited on the background where a mask exists
+    images/<name>.png   RGB, already downscaled and composited on the background where a mask exists (.jpg when
+                        the source image was a JPEG: PrepareScene keeps the encoding)
     masks/<name>.png    optional, 8-bit, 255 = object
     normals/<name>.npy  optional monocular normal prior, float32 [H, W, 3], unit vectors in the *camera* frame (OpenCV)
     gt_mesh.ply         optional ground-truth mesh, in normalised coordinates
@@ -37,7 +38,7 @@ class View:
     c2w: np.ndarray  # [4, 4] camera-to-world, OpenCV convention, normalised coordinates
     width: int  # image width in pixels
     height: int  # image height in pixels
-    image: Path  # absolute path of the RGB PNG
+    image: Path  # absolute path of the RGB image (PNG, or JPEG when the source was)
     mask: Optional[Path] = None  # absolute path of the mask PNG, if any
     normal: Optional[Path] = None  # absolute path of the normal prior .npy, if any
     split: Split = "train"  # train / test / extra (augmented views rendered by 3DGS)

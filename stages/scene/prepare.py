@@ -2,11 +2,14 @@
 
 Steps: load + validate the source, select train / test views, decode every selected view into memory (undistort,
 downscale, composite on the background), normalise coordinates so the object is inside the unit sphere, then write
-``images/``, ``masks/``, ``normals/``, ``gt_mesh.ply`` and ``scene.json``. Every input error is raised before the
+``images/``, ``masks/``, ``normals/``, ``gt_mesh.ply`` and ``scene.json``. Images keep their encoding: a JPEG stays
+JPEG (its bytes copied when nothing changes its pixels, else re-encoded at ``JPEG_QUALITY``), anything else becomes
+PNG; masks are PNG. Every input error is raised before the
 first file is written.
 """
 from __future__ import annotations
 
+import shutil
 import time
 from contextlib import closing
 from dataclasses import dataclass
@@ -15,9 +18,10 @@ from typing import Optional, Sequence
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress, track, write_image
+from stages.common import InputError, ProgressFn, WriteError, no_progress, track, write_image
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import make_demo_scene
 from stages.scene.fingerprint import DEMO
@@ -33,6 +37,9 @@ from stages.scene.source import SourceScene, SourceView, read_mask, read_normal,
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
 MIN_TRAIN = 2  # training views a reconstruction needs
 MAX_NAMES_LOGGED = 8  # held-out view names the log line lists
+JPEG_SUFFIXES = (".jpg", ".jpeg")  # source images that stay JPEG (every other image becomes a lossless PNG)
+JPEG_QUALITY = 95  # when a JPEG has to be re-encoded (downscaled, undistorted, composited, EXIF-rotated)
+EXIF_ORIENTATION = 0x0112  # EXIF tag: a viewer rotates the pixels by it, OpenCV's IMREAD_COLOR too
 
 
 @dataclass
@@ -65,6 +72,8 @@ class DecodedView:
     rgb: np.ndarray  # [h, w, 3] uint8, composited on the background where a mask exists
     mask: Optional[np.ndarray]  # [h, w] uint8 coverage (255 = object)
     normal: Optional[np.ndarray]  # [h, w, 3] float32 unit normals, camera frame
+    suffix: str  # prepared image file suffix: .jpg for a JPEG source, else .png
+    original: Optional[Path]  # the source file when ``rgb`` is its pixels unchanged (a JPEG: copied byte for byte)
 
 
 # -- view selection -----------------------------------------------------------------------------------------------
@@ -219,7 +228,17 @@ def decode_view(src: SourceScene, view: SourceView, cfg: SceneConfig) -> Decoded
         normal = (normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
     K = view.K.copy()
     K[:2] /= f
-    return DecodedView(source=view, K=K, rgb=rgb, mask=mask, normal=normal)
+    jpeg = isinstance(view.image, Path) and view.image.suffix.lower() in JPEG_SUFFIXES
+    converted = view.dist is not None or f > 1 or (mask is not None and cfg.background != "none")
+    original = view.image if jpeg and not converted and not exif_rotated(view.image) else None
+    return DecodedView(source=view, K=K, rgb=rgb, mask=mask, normal=normal, suffix=".jpg" if jpeg else ".png",
+                       original=original)
+
+
+def exif_rotated(path: Path) -> bool:
+    """Whether an image's EXIF orientation asks viewers to rotate or flip it (the cameras see its stored pixels)."""
+    with Image.open(path) as im:
+        return im.getexif().get(EXIF_ORIENTATION, 1) != 1
 
 
 # -- normalisation ------------------------------------------------------------------------------------------------
@@ -264,8 +283,15 @@ def normalisation(src: SourceScene, train: list[DecodedView], padding: float) ->
 def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View:
     """Write one decoded view into the canonical layout and return its ``View``."""
     name = d.source.name
-    image = out_dir / "images" / f"{name}.png"
-    write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR))
+    image = out_dir / "images" / f"{name}{d.suffix}"
+    if d.original is not None:  # a JPEG needing no change keeps its bytes: no second lossy encoding
+        try:
+            shutil.copyfile(d.original, image)
+        except OSError as e:
+            raise WriteError(image, f"could not be written ({e.strerror or type(e).__name__})") from e
+    else:
+        quality = (cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY) if d.suffix == ".jpg" else ()
+        write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR), quality)
     mask = normal = None
     if d.mask is not None:
         mask = out_dir / "masks" / f"{name}.png"

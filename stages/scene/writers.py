@@ -33,15 +33,16 @@ def _w2c(scene: Scene, view: View) -> np.ndarray:
 
 
 def _write_rgb(view: View, path: Path, with_alpha: bool) -> None:
-    """Copy a view's image, as RGBA (alpha = mask) when asked and the view has a mask."""
+    """Copy a view's image, as RGBA (alpha = mask) when asked and the view has a mask; a prepared JPEG is decoded
+    into the PNG ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     mask = view.load_mask() if with_alpha else None
-    if mask is None:
+    if mask is None and view.image.suffix == path.suffix:
         shutil.copyfile(view.image, path)
         return
     bgr = cv2.imread(str(view.image), cv2.IMREAD_COLOR)
-    alpha = cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
-    write_image(path, np.dstack([bgr, alpha]))
+    alpha = None if mask is None else cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
+    write_image(path, bgr if alpha is None else np.dstack([bgr, alpha]))
 
 
 def _write_extras(scene: Scene, view: View, folder: Path, normal_rel: Path, mask_path: Optional[Path]) -> None:
