@@ -19,7 +19,7 @@ import luigi
 from pipeline import artifacts, errors
 from pipeline.config import load_config, section
 from pipeline.fingerprint import code_fingerprint
-from stages.common import InputError, ProgressFn
+from stages.common import CONSOLE, InputError, ProgressFn
 
 logger = logging.getLogger("pipeline")
 
@@ -149,6 +149,12 @@ class StageTask(PipelineTask):
         return artifacts.signature(self.lineage)
 
     @property
+    def label(self) -> str:
+        """The stage's name for people: ``FineSDF``, ``FineSDF[cycle 2]``."""
+        cycle = getattr(self, "cycle", None)
+        return type(self).__name__ + ("" if cycle is None else f"[cycle {cycle}]")
+
+    @property
     def folder(self) -> artifacts.StageFolder:
         return artifacts.StageFolder(self.scene_root / type(self).__name__ / self.signature)
 
@@ -200,14 +206,17 @@ class StageTask(PipelineTask):
                 if not problems:  # another worker finished it while we waited for the lock
                     return
                 folder.set_aside(problems)
+            logger.info("%s: started", self.label, extra=CONSOLE)
+            start = time.time()
             if self.cluster_backend == "slurm":
                 from pipeline.cluster import run_on_cluster
 
                 run_on_cluster(self)
                 if not folder.is_complete():
                     raise RuntimeError(f"{type(self).__name__}: cluster job ended without writing {folder.manifest}")
-                return
-            self.run_here()
+            else:
+                self.run_here()
+            logger.info("%s: done in %s", self.label, duration(time.time() - start), extra=CONSOLE)
 
     def run_here(self, job_id: Optional[str] = None) -> None:
         """Compute the stage in this process (the local backend, or a cluster job on its compute node)."""
@@ -218,7 +227,7 @@ class StageTask(PipelineTask):
             import torch
 
             torch.set_num_threads(threads)
-        logger.info("%s: running in %s", type(self).__name__, out_dir)
+        logger.info("%s: computing in %s", self.label, out_dir)
         start = time.time()
         try:
             result = self.compute(out_dir, self._progress())
@@ -241,7 +250,7 @@ class StageTask(PipelineTask):
             "figures": _figures(result),
         }
         folder.commit(manifest)
-        logger.info("%s: done in %.1f s -> %s", type(self).__name__, manifest["wall_time_s"], folder.root)
+        logger.info("%s: computed in %.1f s -> %s", self.label, manifest["wall_time_s"], folder.root)
 
     def _progress(self) -> ProgressFn:
         last = [0.0]
@@ -262,6 +271,16 @@ class StageTask(PipelineTask):
     def figures(self) -> dict[str, Any]:
         """Key figures of a completed stage (from its manifest)."""
         return artifacts.read_manifest(self.folder.root).get("figures", {})
+
+
+def duration(seconds: float) -> str:
+    """``4.2 s``, ``3 min 12 s``, ``1 h 05 min``."""
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s"
+    return f"{minutes // 60} h {minutes % 60:02d} min"
 
 
 @functools.lru_cache(maxsize=None)

@@ -8,12 +8,18 @@ run a batch of scenes.
     surfacesplat export --scene demo --config configs/demo.yaml --out exported/ [--decimate 50000]
 
 Exit codes: 0 success, 1 a stage failed (``verify``: an artifact failed its check), 2 bad input or configuration.
+The console shows one line per stage start and finish, progress bars, warnings and errors; everything else (Luigi's
+scheduling, each stage's own INFO lines) goes to ``<workdir>/surfacesplat.log``, and with ``--verbose`` to the
+console too.
 """
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import inspect
 import logging
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -42,7 +48,8 @@ def _scheduler(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel Luigi workers")
     p.add_argument("--scheduler-host", default=None, help="central luigid host (default: local scheduler)")
     p.add_argument("--scheduler-port", type=int, default=8082, help="central luigid port")
-    p.add_argument("--verbose", action="store_true", help="also print the traceback of a bad input or config")
+    p.add_argument("--verbose", action="store_true",
+                   help="also print Luigi's scheduling, every INFO line and the traceback of a bad input or config")
 
 
 def _mesh_formats(value: str) -> tuple[str, ...]:
@@ -55,11 +62,29 @@ def _mesh_formats(value: str) -> tuple[str, ...]:
     return formats
 
 
+def version() -> str:
+    """The installed package's version (``unknown`` when the checkout is used without installing it)."""
+    try:
+        return importlib.metadata.version("surfacesplat")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def task_list() -> str:
+    """``tasks:`` and one line per task of ``pipeline``: its name and the first line of its docstring."""
+    tasks = {name: getattr(pipeline, name) for name in pipeline.__all__}
+    width = max(map(len, tasks))
+    lines = [f"  {name:<{width}}  {(inspect.getdoc(cls) or '').splitlines()[0]}" for name, cls in tasks.items()]
+    return "tasks:\n" + "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="surfacesplat", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run a workflow task (SurfaceSplatCycle, SDFOnly, Ablation, NeuSG, ...)")
+    run = sub.add_parser("run", help="run a workflow task (SurfaceSplatCycle, SDFOnly, Ablation, NeuSG, ...)",
+                         epilog=task_list(), formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("task", help="task name, e.g. SurfaceSplatCycle")
     _common(run)
     _scheduler(run)
@@ -136,8 +161,7 @@ def stage_rows(task: luigi.Task) -> list[tuple[str, StageTask]]:
     rows: dict[str, tuple[str, StageTask]] = {}
     for t in walk(task):
         if isinstance(t, StageTask):
-            label = type(t).__name__ + (f"[cycle {t.cycle}]" if hasattr(t, "cycle") else "")
-            rows.setdefault(str(t.folder.root), (label, t))
+            rows.setdefault(str(t.folder.root), (t.label, t))
     return list(rows.values())
 
 
@@ -167,42 +191,81 @@ def verify(task: luigi.Task) -> int:
 
 
 def run_tasks(tasks: list[luigi.Task], args: argparse.Namespace) -> int:
-    env: dict[str, Any] = {"workers": args.workers, "log_level": "INFO"}  # Luigi's default DEBUG floods the console
+    env: dict[str, Any] = {"workers": args.workers, "log_level": "INFO"}  # Luigi's default DEBUG floods the log
     if args.scheduler_host:
         env.update(scheduler_host=args.scheduler_host, scheduler_port=args.scheduler_port)
     else:
         env["local_scheduler"] = True
+    # Luigi's own console handler would print its scheduling: ``quiet_console`` routes its logger instead.
+    luigi.configuration.get_config().set("core", "no_configure_logging", "true")
     result = luigi.build(tasks, detailed_summary=True, **env)  # Luigi logs its execution summary itself
     if errors.reported():  # a bad input found while Luigi scheduled or ran a stage (printed as one line)
         return 2
-    return 1 if result.status in FAILED else 0
+    if result.status in FAILED:
+        print(f"surfacesplat: {result.status.value[1]} (see {errors.log_path(getattr(tasks[0], 'workdir', '.'))})",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+class ConsoleFilter(logging.Filter):
+    """Passes warnings, errors and the records marked ``extra=CONSOLE`` (stage start / finish); everything when
+    verbose."""
+
+    def __init__(self, verbose: bool):
+        super().__init__()
+        self.verbose = verbose
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.verbose or record.levelno >= logging.WARNING or bool(getattr(record, "console", False))
+
+
+class ConsoleFormatter(logging.Formatter):
+    """``12:03:41 CoarseSDF: started``; warnings and errors say which they are."""
+
+    def __init__(self) -> None:
+        super().__init__("%(asctime)s %(message)s", datefmt="%H:%M:%S")
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        text = super().formatMessage(record)
+        return text if record.levelno < logging.WARNING else text.replace(" ", f" {record.levelname}: ", 1)
+
+
+@contextmanager
+def quiet_console(workdir: str | Path, verbose: bool) -> Iterator[None]:
+    """Log everything of ``pipeline``, ``stages`` and Luigi to ``<workdir>/surfacesplat.log``; show on the console
+    only what ``ConsoleFilter`` passes."""
+    log_file = errors.log_path(workdir)
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    console = logging.StreamHandler()
+    console.setFormatter(ConsoleFormatter())
+    console.addFilter(ConsoleFilter(verbose))
+    to_file = logging.FileHandler(log_file)
+    to_file.setFormatter(logging.Formatter("%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"))
+    handlers = [(name, h) for name in ("pipeline", "stages", "luigi-interface") for h in (console, to_file)]
+    for name, h in handlers:
+        logging.getLogger(name).addHandler(h)
+        logging.getLogger(name).setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        for name, h in handlers:
+            logging.getLogger(name).removeHandler(h)
+        to_file.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     """Exit codes: 0 done, 1 a stage failed, 2 bad input or config (one line on stderr, traceback in the log)."""
     args = build_parser().parse_args(argv)
     errors.reset()
-    errors.set_verbose(bool(getattr(args, "verbose", False)))
-    log_file = errors.log_path(args.workdir)
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    console = logging.StreamHandler()
-    console.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
-    to_file = logging.FileHandler(log_file)
-    to_file.setFormatter(logging.Formatter("%(asctime)s %(process)d %(name)s %(levelname)s %(message)s"))
-    handlers = [(name, h) for name in ("pipeline", "stages") for h in (console, to_file)]
-    handlers.append(("luigi-interface", to_file))
-    for name, h in handlers:  # Luigi configures its own console handler of 'luigi-interface'
-        logging.getLogger(name).addHandler(h)
-        logging.getLogger(name).setLevel(logging.INFO)
-    try:
-        return _main(args)
-    except errors.BAD_INPUT as e:
-        errors.report(e, args.workdir)
-        return 2
-    finally:
-        for name, h in handlers:
-            logging.getLogger(name).removeHandler(h)
-        to_file.close()
+    verbose = bool(getattr(args, "verbose", False))
+    errors.set_verbose(verbose)
+    with quiet_console(args.workdir, verbose):
+        try:
+            return _main(args)
+        except errors.BAD_INPUT as e:
+            errors.report(e, args.workdir)
+            return 2
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -23,6 +23,10 @@ CHUNK = 1 << 20  # bytes read at a time when hashing a file
 # A stage reports progress as (fraction done in [0, 1], short status message).
 ProgressFn = Callable[[float, str], None]
 
+# ``extra=`` of the INFO records a quiet console shows (stage start / finish, ETA); every other INFO record goes to
+# the log file only (``pipeline.cli``).
+CONSOLE = {"console": True}
+
 
 def no_progress(fraction: float, message: str) -> None:
     """Progress callback that ignores everything (default for library use)."""

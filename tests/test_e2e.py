@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from pipeline import errors
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -53,7 +55,7 @@ def test_export_reuses_the_cycle_and_writes_world_frame_files(one_cycle: Path) -
     out = one_cycle / "exported"
     res = cli(one_cycle, "export", "--scene", "demo", "--config", "configs/tiny.yaml", "--out", str(out),
               "--decimate", "2000")  # fmt: skip
-    assert stage_folders(one_cycle) == before and "ran successfully" not in res.stdout + res.stderr
+    assert stage_folders(one_cycle) == before and ": started" not in res.stdout + res.stderr
     for name in ("mesh.ply", "mesh.obj", "mesh.glb", "splat.ply", "splat.splat", "transform.json",
                  "cameras/transforms.json", "cameras/sparse/0/images.txt"):  # fmt: skip
         assert (out / name).exists(), name
@@ -69,9 +71,12 @@ def test_export_reuses_the_cycle_and_writes_world_frame_files(one_cycle: Path) -
 
 def test_identical_rerun_is_fast_and_does_nothing(one_cycle: Path) -> None:
     before = stage_folders(one_cycle)
+    start = errors.log_path(one_cycle).stat().st_size
     res = cli(one_cycle, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
     assert stage_folders(one_cycle) == before
-    log = res.stdout + res.stderr
+    assert ": started" not in res.stdout + res.stderr  # the console names no stage
+    with open(errors.log_path(one_cycle)) as f:  # Luigi's summary of this run, in the log
+        log = f.read()[start:]
     assert "ran successfully" not in log  # Luigi's summary lists nothing as run
     assert "complete ones were encountered" in log
     # how long it takes is measured in bench/pipeline.py (a timing here failed on a slow shared host: 12.7 s)

@@ -1,0 +1,54 @@
+"""The quiet console of ``surfacesplat``: stage start / finish lines, warnings and errors; Luigi's scheduling only
+with ``--verbose``, everything in ``<workdir>/surfacesplat.log``; ``--help`` lists the tasks, ``--version``."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pipeline
+from pipeline import errors
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def surfacesplat(*args: str) -> subprocess.CompletedProcess:
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT, capture_output=True, timeout=300)
+    res.stdout, res.stderr = res.stdout.decode(), res.stderr.decode()  # not text=True: keep "\r" as sent
+    return res
+
+
+def shown(res: subprocess.CompletedProcess) -> list[str]:
+    """The lines a terminal shows (a progress bar cleared with "\\r" leaves nothing)."""
+    lines = [line.split("\r")[-1] for line in (res.stdout + res.stderr).split("\n")]
+    return [line for line in lines if line.strip()]
+
+
+def test_a_run_shows_one_line_per_stage_start_and_finish_and_the_log_keeps_the_rest(tmp_path: Path) -> None:
+    args = ("run", "PrepareScene", "--scene", "demo", "--config", "configs/tiny.yaml", "--workdir", str(tmp_path))
+    res = surfacesplat(*args)
+    assert res.returncode == 0, res.stderr[-3000:]
+    lines = shown(res)
+    assert len(lines) == 2, lines
+    assert re.fullmatch(r"\d\d:\d\d:\d\d PrepareScene: started", lines[0])
+    assert re.fullmatch(r"\d\d:\d\d:\d\d PrepareScene: done in \d+\.\d s", lines[1])
+    log = errors.log_path(tmp_path).read_text()
+    for text in ("Informed scheduler", "Luigi Execution Summary", "PrepareScene: computing in", "held out"):
+        assert text in log, text
+    verbose = surfacesplat(*args, "--verbose")  # nothing to do: Luigi says so, on the console too
+    assert verbose.returncode == 0
+    assert "Informed scheduler" in verbose.stderr and "complete ones were encountered" in verbose.stderr
+
+
+def test_help_lists_every_task_with_one_line() -> None:
+    res = surfacesplat("run", "--help")
+    assert res.returncode == 0
+    tasks = res.stdout.split("tasks:\n", 1)[1].splitlines()
+    assert [line.split()[0] for line in tasks] == list(pipeline.__all__)
+    assert "SurfaceSplatCycle  SurfaceSplat end to end" in res.stdout
+
+
+def test_version() -> None:
+    res = surfacesplat("--version")
+    assert res.returncode == 0 and re.fullmatch(r"surfacesplat \S+\n", res.stdout)
