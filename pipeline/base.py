@@ -19,7 +19,7 @@ import luigi
 from pipeline import artifacts, errors
 from pipeline.config import load_config, section
 from pipeline.fingerprint import code_fingerprint
-from stages.common import CONSOLE, InputError, ProgressFn
+from stages.common import CONSOLE, InputError, ProgressFn, duration
 
 logger = logging.getLogger("pipeline")
 
@@ -271,16 +271,6 @@ class StageTask(PipelineTask):
     def figures(self) -> dict[str, Any]:
         """Key figures of a completed stage (from its manifest)."""
         return artifacts.read_manifest(self.folder.root).get("figures", {})
-
-
-def duration(seconds: float) -> str:
-    """``4.2 s``, ``3 min 12 s``, ``1 h 05 min``."""
-    if seconds < 60:
-        return f"{seconds:.1f} s"
-    minutes, secs = divmod(int(round(seconds)), 60)
-    if minutes < 60:
-        return f"{minutes} min {secs:02d} s"
-    return f"{minutes // 60} h {minutes % 60:02d} min"
 
 
 @functools.lru_cache(maxsize=None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 import sys
+import time
 from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, Sequence, TypeVar
@@ -62,6 +63,27 @@ def write_image(path: Any, image: Any, params: Sequence[int] = ()) -> None:
         raise WriteError(path)
 
 
+ETA_AFTER_S = 10.0  # a loop with ``eta`` logs its estimate once it has run this long (past its first step)
+
+
+def duration(seconds: float) -> str:
+    """``4.2 s``, ``3 min 12 s``, ``1 h 05 min``."""
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s"
+    return f"{minutes // 60} h {minutes % 60:02d} min"
+
+
+def log_eta(desc: str, done: int, total: int, seconds: float) -> None:
+    """One console line: ``coarse SDF: ~3 min 52 s left at 12 it/s`` (``done`` steps took ``seconds``)."""
+    rate = done / max(seconds, 1e-9)
+    with tqdm.external_write_mode(file=sys.stderr):  # clear the bars, write the line, redraw them
+        logger.info("%s: ~%s left at %s it/s", desc, duration((total - done) / rate),
+                    f"{rate:.1f}" if rate < 10 else f"{rate:.0f}", extra=CONSOLE)
+
+
 def track(
     iterable: Iterable[T],
     total: int,
@@ -69,6 +91,7 @@ def track(
     progress: Optional[ProgressFn] = None,
     every: int = 1,
     postfix: Optional[Callable[[], str]] = None,
+    eta: bool = False,
 ) -> Iterator[T]:
     """Iterate with a tqdm bar and feed the same fraction to ``progress`` every ``every`` steps.
 
@@ -79,13 +102,22 @@ def track(
         progress: stage progress callback (Luigi's percentage / status message).
         every: callback period in items.
         postfix: optional function returning a short string (e.g. current loss) for the message.
+        eta: log the time left once, from the throughput after the first step, when the loop runs ``ETA_AFTER_S``.
     """
     # In a log file (no TTY) a bar line every second would flood it: update every 30 s there.
     interval = 1.0 if sys.stderr.isatty() else 30.0
     bar = tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=interval)
+    first: Optional[float] = None  # when the first step ended (it warms up: not counted)
     try:
         for i, item in enumerate(bar):
             yield item
+            if eta:
+                now = time.perf_counter()
+                if first is None:
+                    first = now
+                elif now - first > ETA_AFTER_S and i + 1 < total:
+                    log_eta(desc, i, total - 1, now - first)
+                    eta = False
             if progress is not None and ((i + 1) % every == 0 or i + 1 == total):
                 msg = f"{desc} {i + 1}/{total}"
                 if postfix is not None:

@@ -2,13 +2,18 @@
 with ``--verbose``, everything in ``<workdir>/surfacesplat.log``; ``--help`` lists the tasks, ``--version``."""
 from __future__ import annotations
 
+import logging
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+import pytest
 
 import pipeline
 from pipeline import errors
+from stages import common
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,3 +57,19 @@ def test_help_lists_every_task_with_one_line() -> None:
 def test_version() -> None:
     res = surfacesplat("--version")
     assert res.returncode == 0 and re.fullmatch(r"surfacesplat \S+\n", res.stdout)
+
+
+def test_a_long_loop_logs_its_eta_once_on_the_console(monkeypatch: pytest.MonkeyPatch,
+                                                       caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setattr(common, "ETA_AFTER_S", 0.05)
+    with caplog.at_level(logging.INFO, logger="stages"):
+        for _ in common.track(range(40), 40, "toy loop", eta=True):
+            time.sleep(0.01)
+        for _ in common.track(range(40), 40, "quiet loop"):
+            time.sleep(0.01)
+    (record,) = caplog.records
+    assert record.console and re.fullmatch(r"toy loop: ~\d+\.\d s left at \d+(\.\d)? it/s", record.getMessage())
+
+
+def test_durations_read_well() -> None:
+    assert [common.duration(s) for s in (4.24, 192, 3900)] == ["4.2 s", "3 min 12 s", "1 h 05 min"]

@@ -342,7 +342,7 @@ def run_train_gaussians(
     def postfix() -> str:
         return f"loss {last.get('loss', 0):.4f} N={last.get('n_gaussians', 0)}"
 
-    for _ in track(steps, total=len(steps), desc="3DGS", progress=progress, every=10, postfix=postfix):
+    for _ in track(steps, total=len(steps), desc="3DGS", progress=progress, every=10, postfix=postfix, eta=True):
         last = trainer.step()
         if trainer.step_count % trainer.checkpoint_every == 0:
             trainer.save_checkpoint(ckpt)

@@ -340,7 +340,7 @@ class Trainer:
         t0 = time.perf_counter() - self.elapsed
         postfix = lambda: "" if last is None else f"psnr {last.psnr:.2f} s {self.model.inv_s:.0f}"  # noqa: E731
         start = self.iteration
-        for it in track(range(start, cfg.iterations), cfg.iterations - start, desc, progress, 10, postfix):
+        for it in track(range(start, cfg.iterations), cfg.iterations - start, desc, progress, 10, postfix, eta=True):
             if before_step is not None:
                 before_step(it)
             last = self.step(it)
