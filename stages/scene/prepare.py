@@ -4,8 +4,7 @@ Steps: load + validate the source, select train / test views, decode every selec
 downscale, composite on the background), normalise coordinates so the object is inside the unit sphere, then write
 ``images/``, ``masks/``, ``normals/``, ``gt_mesh.ply`` and ``scene.json``. Images keep their encoding: a JPEG stays
 JPEG (its bytes copied when nothing changes its pixels, else re-encoded at ``JPEG_QUALITY``), anything else becomes
-PNG; masks are PNG. Every input error is raised before the
-first file is written.
+PNG; masks are PNG. Every input error is raised before the first file is written.
 """
 from __future__ import annotations
 
