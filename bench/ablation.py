@@ -17,6 +17,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT))
+
+from run_info import stamp, stamp_line  # noqa: E402
 
 
 def main() -> None:
@@ -33,7 +36,6 @@ def main() -> None:
                    check=True)
     elapsed = time.time() - start
 
-    sys.path.insert(0, str(ROOT))
     import pipeline
 
     task = pipeline.Ablation(scene="demo", config=args.config, set=" ".join(args.set), workdir=args.workdir)

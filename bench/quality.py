@@ -157,8 +157,6 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS, help="folder of quality.md / .json / pictures")
     args = parser.parse_args()
 
-    import luigi
-
     import pipeline
     from pipeline.cli import run_tasks
 

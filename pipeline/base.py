@@ -19,7 +19,7 @@ import luigi
 from pipeline import artifacts, errors
 from pipeline.config import load_config, section
 from pipeline.fingerprint import code_fingerprint
-from stages.common import InputError, ProgressFn
+from stages.common import CONSOLE, InputError, ProgressFn, duration
 
 logger = logging.getLogger("pipeline")
 
@@ -150,6 +150,12 @@ class StageTask(PipelineTask):
         return artifacts.signature(self.lineage)
 
     @property
+    def label(self) -> str:
+        """The stage's name for people: ``FineSDF``, ``FineSDF[cycle 2]``."""
+        cycle = getattr(self, "cycle", None)
+        return type(self).__name__ + ("" if cycle is None else f"[cycle {cycle}]")
+
+    @property
     def folder(self) -> artifacts.StageFolder:
         return artifacts.StageFolder(self.scene_root / type(self).__name__ / self.signature)
 
@@ -201,14 +207,17 @@ class StageTask(PipelineTask):
                 if not problems:  # another worker finished it while we waited for the lock
                     return
                 folder.set_aside(problems)
+            logger.info("%s: started", self.label, extra=CONSOLE)
+            start = time.time()
             if self.cluster_backend == "slurm":
                 from pipeline.cluster import run_on_cluster
 
                 run_on_cluster(self)
                 if not folder.is_complete():
                     raise RuntimeError(f"{type(self).__name__}: cluster job ended without writing {folder.manifest}")
-                return
-            self.run_here()
+            else:
+                self.run_here()
+            logger.info("%s: done in %s", self.label, duration(time.time() - start), extra=CONSOLE)
 
     def run_here(self, job_id: Optional[str] = None) -> None:
         """Compute the stage in this process (the local backend, or a cluster job on its compute node)."""
@@ -219,7 +228,7 @@ class StageTask(PipelineTask):
             import torch
 
             torch.set_num_threads(threads)
-        logger.info("%s: running in %s", type(self).__name__, out_dir)
+        logger.info("%s: computing in %s", self.label, out_dir)
         start = time.time()
         try:
             result = self.compute(out_dir, self._progress())
@@ -242,7 +251,7 @@ class StageTask(PipelineTask):
             "figures": _figures(result),
         }
         folder.commit(manifest)
-        logger.info("%s: done in %.1f s -> %s", type(self).__name__, manifest["wall_time_s"], folder.root)
+        logger.info("%s: computed in %.1f s -> %s", self.label, manifest["wall_time_s"], folder.root)
 
     def _progress(self) -> ProgressFn:
         last = [0.0]

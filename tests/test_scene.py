@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -12,11 +13,12 @@ import open3d as o3d
 import pytest
 import trimesh
 
+from stages.common import InputError
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.demo import make_demo_scene, mug_mesh
 from stages.scene.fingerprint import fingerprint_source
 from stages.scene.model import Scene
-from stages.scene.prepare import run_prepare_scene, select_views
+from stages.scene.prepare import holdout_rule, run_prepare_scene, select_views
 from stages.scene.writers import write_scene
 
 DEMO = DemoSceneConfig(resolution=33, n_train=4, n_test=3, seed=2)
@@ -67,6 +69,92 @@ def test_format_split_is_used_by_default() -> None:
     assert train == [0, 3] and test == [4]
     train, test = select_views(src, SceneConfig(train_views=(0, 4)))  # a test-split view used for training
     assert train == [0, 4] and test == [5, 6]
+
+
+def test_no_split_holds_out_every_kth_view_and_never_trains_on_it() -> None:
+    src = make_demo_scene(DEMO)
+    for v in src.views:  # a format without a test split (DTU, instant-ngp, Blender train only)
+        v.split = None
+    everything = list(range(len(src.views)))
+    assert select_views(src, SceneConfig()) == ([1, 2, 3, 4, 5, 6], [0])  # every 8th of 7 views: view 0
+    assert select_views(src, SceneConfig(holdout_every=3)) == ([1, 2, 4, 5], [0, 3, 6])
+    assert select_views(src, SceneConfig(holdout_every=0)) == (everything, [])
+    assert select_views(src, SceneConfig(test_views=())) == (everything, [])  # explicit: no held-out views
+    train, test = select_views(src, SceneConfig(n_train=3))  # a training selection holds out the rest, as before
+    assert train == [0, 3, 6] and test == [1, 2, 4, 5]
+    assert select_views(src, SceneConfig(holdout_every=3, n_test=2)) == ([1, 2, 4, 5], [0, 6])
+    assert holdout_rule(src, SceneConfig()) == "every 8th view (scene.holdout_every=8): no test split"
+    assert holdout_rule(src, SceneConfig(holdout_every=2)).startswith("every 2nd view")
+    assert holdout_rule(src, SceneConfig(test_views=())) == "none (scene.test_views: [])"
+    assert holdout_rule(make_demo_scene(DEMO), SceneConfig()) == "the format's test split"
+    two = replace(src, views=src.views[:2])  # holding one out would leave one view to train on: none held out
+    assert select_views(two, SceneConfig()) == ([0, 1], [])
+    assert holdout_rule(two, SceneConfig()).startswith("none: every 8th view (scene.holdout_every=8) would leave")
+    assert select_views(src, SceneConfig(holdout_every=1)) == (everything, [])
+
+
+def test_prepared_scene_records_and_logs_why_views_are_held_out(dtu_src: Path, tmp_path: Path,
+                                                                caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="stages"):
+        s = prepare(dtu_src, tmp_path / "out")
+    assert [v.name for v in s.test_views] == ["000000"] and "000000" not in {v.name for v in s.train_views}
+    assert s.held_out == "every 8th view (scene.holdout_every=8): no test split"
+    lines = [r.getMessage() for r in caplog.records if "held out" in r.getMessage()]
+    assert lines == [f"{s.name}: 1 of 7 views held out (000000): every 8th view (scene.holdout_every=8): no test split"]
+    assert prepare(dtu_src, tmp_path / "none", test_views=()).test_views == []
+
+
+# -- image encoding -------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def jpeg_src(demo_scene: Scene, tmp_path_factory) -> Path:
+    """The demo as a COLMAP folder of JPEG images (masks stay PNG files beside them)."""
+    src = write_scene(demo_scene, tmp_path_factory.mktemp("jpeg") / "src", "colmap")
+    for png in (src / "images").glob("*.png"):
+        cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        png.unlink()
+    images = src / "sparse" / "0" / "images.txt"
+    images.write_text(images.read_text().replace(".png", ".jpg"))
+    return src
+
+
+def test_jpeg_stays_jpeg_with_its_bytes_when_nothing_changes(jpeg_src: Path, tmp_path: Path) -> None:
+    s = prepare(jpeg_src, tmp_path / "out", background="none")  # masks, but nothing composited on them
+    for v in s.views:
+        assert v.image.suffix == ".jpg" and v.mask.suffix == ".png"
+        assert v.image.read_bytes() == (jpeg_src / "images" / f"{v.name}.jpg").read_bytes()
+    assert not list((tmp_path / "out" / "images").glob("*.png"))
+
+
+def test_jpeg_changed_is_reencoded_as_jpeg(jpeg_src: Path, tmp_path: Path) -> None:
+    s = prepare(jpeg_src, tmp_path / "out", background="none", downscale=2)
+    for v in s.views:
+        source = cv2.imread(str(jpeg_src / "images" / f"{v.name}.jpg")).astype(np.float32)
+        expect = cv2.resize(source[:32, :32], (16, 16), interpolation=cv2.INTER_AREA)
+        assert v.image.suffix == ".jpg" and np.abs(v.load_rgb() * 255 - expect[..., ::-1]).mean() < 6.0  # JPEG at 16 px
+    composited = prepare(jpeg_src, tmp_path / "white")  # composited on white where the masks say background
+    assert all(v.image.suffix == ".jpg" for v in composited.views)
+    assert composited.views[0].image.read_bytes() != (jpeg_src / "images" / f"{composited.views[0].name}.jpg").read_bytes()
+
+
+def test_exif_rotated_jpeg_is_rejected_naming_the_file(jpeg_src: Path, tmp_path: Path) -> None:
+    """Cameras may be for the stored or the displayed pixels of an EXIF-rotated JPEG: refused, never guessed."""
+    from PIL import Image
+
+    src = tmp_path / "src"
+    shutil.copytree(jpeg_src, src)
+    victim = next((src / "images").glob("*.jpg"))
+    with Image.open(victim) as im:
+        exif = im.getexif()
+        exif[0x0112] = 6  # "rotate 90 degrees clockwise to display"
+        im.save(victim, exif=exif, quality=95)
+    with pytest.raises(InputError, match=f"{victim.name}: EXIF orientation 6"):
+        prepare(src, tmp_path / "out", background="none")
+    assert not (tmp_path / "out" / "scene.json").exists()
+
+
+def test_png_sources_stay_png(demo_scene: Scene, dtu_src: Path, tmp_path: Path) -> None:
+    assert all(v.image.suffix == ".png" for v in demo_scene.views)
+    assert all(v.image.suffix == ".png" for v in prepare(dtu_src, tmp_path / "out").views)
 
 
 # -- downscaling and compositing ------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ DEMO = DemoSceneConfig(resolution=40, n_train=4, n_test=3, seed=3)
 
 
 def prepare(source, out: Path, **cfg) -> Scene:
+    cfg.setdefault("holdout_every", 0)  # the loaders' own splits; the hold-out rule has its tests in test_scene.py
     out.mkdir(parents=True)
     run_prepare_scene(source, SceneConfig(**cfg), DEMO, out)
     return Scene.load(out)
@@ -224,8 +225,8 @@ def test_dtu_conventions_independent_of_writers(tmp_path: Path) -> None:
     assert np.allclose(scene.to_world, S)
     x_norm = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 3))
     x_world = transform_points(S, x_norm)
-    for i, view in enumerate(scene.views):
-        uvw = np.c_[x_world, np.ones(20)] @ cams[f"world_mat_{i}"][:3].T
+    for view in scene.views:  # the view named 000 is world_mat_0 (the split puts view 0 last: held out)
+        uvw = np.c_[x_world, np.ones(20)] @ cams[f"world_mat_{int(view.name)}"][:3].T
         assert np.allclose(view.project(x_norm)[0], uvw[:, :2] / uvw[:, 2:] + 0.5)
 
 

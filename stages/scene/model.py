@@ -4,7 +4,8 @@ Loaders (``stages.scene.loaders``) turn DTU/NeuS, NeRF-Blender, instant-ngp and 
 synthetic scenes) into this canonical layout, validated once, so no other stage knows about source formats::
 
     scene.json          cameras, split, bounds, normalisation (this module)
-    images/<name>.png   RGB, already downscaled and composited on the background where a mask exists
+    images/<name>.png   RGB, already downscaled and composited on the background where a mask exists (.jpg when
+                        the source image was a JPEG: PrepareScene keeps the encoding)
     masks/<name>.png    optional, 8-bit, 255 = object
     normals/<name>.npy  optional monocular normal prior, float32 [H, W, 3], unit vectors in the *camera* frame (OpenCV)
     depths/<name>.<ext> optional depth map copied as the source stores it (nerfstudio depth_file_path): its own
@@ -39,7 +40,7 @@ class View:
     c2w: np.ndarray  # [4, 4] camera-to-world, OpenCV convention, normalised coordinates
     width: int  # image width in pixels
     height: int  # image height in pixels
-    image: Path  # absolute path of the RGB PNG
+    image: Path  # absolute path of the RGB image (PNG, or JPEG when the source was)
     mask: Optional[Path] = None  # absolute path of the mask PNG, if any
     normal: Optional[Path] = None  # absolute path of the normal prior .npy, if any
     split: Split = "train"  # train / test / extra (augmented views rendered by 3DGS)
@@ -114,6 +115,7 @@ class Scene:
     gt_mesh: Optional[Path] = None  # ground-truth mesh in normalised coordinates, if known
     source: str = ""  # where the scene came from (folder or generator)
     format: str = ""  # source format name
+    held_out: str = ""  # why the test views are held out, e.g. "every 8th view (scene.holdout_every=8): no test split"
 
     def split(self, split: Split) -> list[View]:
         return [v for v in self.views if v.split == split]
@@ -152,6 +154,7 @@ class Scene:
             "bbox": self.bbox.tolist(),
             "to_world": np.asarray(self.to_world).tolist(),
             "gt_mesh": rel(self.gt_mesh),
+            "held_out": self.held_out,
             "views": [
                 {
                     "name": v.name,
@@ -209,4 +212,5 @@ class Scene:
             gt_mesh=ab(data.get("gt_mesh")),
             source=data.get("source", ""),
             format=data.get("format", ""),
+            held_out=data.get("held_out", ""),
         )

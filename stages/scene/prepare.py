@@ -2,8 +2,10 @@
 
 Steps: load + validate the source, select train / test views, decode every selected view into memory (undistort,
 downscale, composite on the background), normalise coordinates so the object is inside the unit sphere, then write
-``images/``, ``masks/``, ``normals/``, ``depths/`` (copied as they are), ``gt_mesh.ply`` and ``scene.json``. Every
-input error is raised before the first file is written.
+``images/``, ``masks/``, ``normals/``, ``depths/`` (copied as they are), ``gt_mesh.ply`` and ``scene.json``. Images
+keep their encoding: a JPEG stays JPEG (its bytes copied when nothing changes its pixels, else re-encoded at
+``JPEG_QUALITY``), anything else becomes PNG; masks are PNG. Every input error is raised before the first file is
+written.
 """
 from __future__ import annotations
 
@@ -33,6 +35,9 @@ from stages.scene.source import SourceScene, SourceView, read_mask, read_normal,
 
 UNIT_BOX = np.array([[-1.0] * 3, [1.0] * 3])
 MIN_TRAIN = 2  # training views a reconstruction needs
+MAX_NAMES_LOGGED = 8  # held-out view names the log line lists
+JPEG_SUFFIXES = (".jpg", ".jpeg")  # source images that stay JPEG (every other image becomes a lossless PNG)
+JPEG_QUALITY = 95  # when a JPEG has to be re-encoded (downscaled, undistorted, composited)
 
 
 @dataclass
@@ -50,6 +55,7 @@ class PrepareResult:
     has_normals: bool  # every selected view has a normal prior
     has_gt_mesh: bool  # a ground-truth mesh was written
     normalisation: str  # how the unit sphere was found: format / visual_hull / format_bounds / sparse_points / cameras
+    held_out: str  # why the held-out views are held out, e.g. "every 8th view (scene.holdout_every=8): no test split"
     scale: float  # world length of one normalised unit
     bbox: list[list[float]]  # [2, 3] object bounds in normalised coordinates
     seconds: float  # wall time
@@ -64,6 +70,8 @@ class DecodedView:
     rgb: np.ndarray  # [h, w, 3] uint8, composited on the background where a mask exists
     mask: Optional[np.ndarray]  # [h, w] uint8 coverage (255 = object)
     normal: Optional[np.ndarray]  # [h, w, 3] float32 unit normals, camera frame
+    suffix: str  # prepared image file suffix: .jpg for a JPEG source, else .png
+    original: Optional[Path]  # the source file when ``rgb`` is its pixels unchanged (a JPEG: copied byte for byte)
 
 
 # -- view selection -----------------------------------------------------------------------------------------------
@@ -87,15 +95,53 @@ def checked_indices(indices: Sequence[int], n: int, key: str, where: str) -> lis
     return out
 
 
+def ordinal(k: int) -> str:
+    """``1st``, ``2nd``, ``3rd``, ``8th``, ``11th``, ``22nd``, ..."""
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
+def every_kth(src: SourceScene, cfg: SceneConfig) -> Optional[list[int]]:
+    """Views 0, k, 2k, ... (k = ``holdout_every``) when they are the held-out views: nothing else names or leaves any
+    out (no ``test_views``, no test split, neither ``train_views`` nor ``n_train``), k > 0, and at least
+    ``MIN_TRAIN`` views stay for training; else None."""
+    if cfg.test_views is not None or src.has_split or cfg.train_views is not None or cfg.n_train is not None:
+        return None
+    held = list(range(0, len(src.views), cfg.holdout_every)) if cfg.holdout_every > 0 else []
+    return held if held and len(src.views) - len(held) >= MIN_TRAIN else None
+
+
+def holdout_rule(src: SourceScene, cfg: SceneConfig) -> str:
+    """Why the held-out views are the ones ``select_views`` holds out (logged, and ``held_out`` in scene.json)."""
+    if cfg.test_views is not None:
+        return "the views of scene.test_views" if cfg.test_views else "none (scene.test_views: [])"
+    if src.has_split:
+        return "the format's test split"
+    if cfg.train_views is not None or cfg.n_train is not None:
+        return "the views not chosen for training (scene.train_views / scene.n_train)"
+    k = cfg.holdout_every
+    if k == 0:
+        return "none (scene.holdout_every=0)"
+    if every_kth(src, cfg) is None:
+        return (f"none: every {ordinal(k)} view (scene.holdout_every={k}) would leave fewer than {MIN_TRAIN} of "
+                f"{len(src.views)} views for training")
+    return f"every {ordinal(k)} view (scene.holdout_every={k}): no test split"
+
+
 def select_views(src: SourceScene, cfg: SceneConfig) -> tuple[list[int], list[int]]:
     """Indices of the training and held-out views (train in the order given).
 
     Training: ``train_views``, else ``n_train`` evenly spaced among the format's training split (or among the views
-    not held out), else all of those. Held out: ``test_views``, else the format's test split, else every view not used
-    for training; capped at ``n_test`` evenly spaced views.
+    not held out), else all of those. Held out: ``test_views`` (``[]``: none), else the format's test split, else
+    every view not used for training; when that would be none (no split, no ``train_views`` / ``n_train``), views
+    0, k, 2k, ... for k = ``holdout_every`` (the LLFF / 3DGS convention; 0, or fewer than ``MIN_TRAIN`` views left
+    to train on: none, ``every_kth``). Capped at ``n_test`` evenly spaced views. A held-out view is never a training
+    view.
     """
     n, where = len(src.views), src.root
     test = None if cfg.test_views is None else checked_indices(cfg.test_views, n, "test_views", where)
+    held = every_kth(src, cfg)
+    test = held if held is not None else test
     if cfg.train_views is not None:
         train = checked_indices(cfg.train_views, n, "train_views", where)
     else:
@@ -180,7 +226,11 @@ def decode_view(src: SourceScene, view: SourceView, cfg: SceneConfig) -> Decoded
         normal = (normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
     K = view.K.copy()
     K[:2] /= f
-    return DecodedView(source=view, K=K, rgb=rgb, mask=mask, normal=normal)
+    jpeg = isinstance(view.image, Path) and view.image.suffix.lower() in JPEG_SUFFIXES
+    converted = view.dist is not None or f > 1 or (mask is not None and cfg.background != "none")
+    original = view.image if jpeg and not converted else None  # (EXIF-rotated files are rejected when read)
+    return DecodedView(source=view, K=K, rgb=rgb, mask=mask, normal=normal, suffix=".jpg" if jpeg else ".png",
+                       original=original)
 
 
 # -- normalisation ------------------------------------------------------------------------------------------------
@@ -222,18 +272,27 @@ def normalisation(src: SourceScene, train: list[DecodedView], padding: float) ->
 
 
 # -- writing ------------------------------------------------------------------------------------------------------
+def copy_file(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` unchanged; a failure raises :class:`WriteError` naming ``dst``."""
+    try:
+        shutil.copyfile(src, dst)
+    except OSError as e:
+        raise WriteError(dst, f"could not be written ({e.strerror or type(e).__name__})") from e
+
+
 def write_view(d: DecodedView, split: str, T: np.ndarray, out_dir: Path) -> View:
     """Write one decoded view into the canonical layout and return its ``View``."""
     name = d.source.name
-    image = out_dir / "images" / f"{name}.png"
-    write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR))
+    image = out_dir / "images" / f"{name}{d.suffix}"
+    if d.original is not None:  # a JPEG needing no change keeps its bytes: no second lossy encoding
+        copy_file(d.original, image)
+    else:
+        quality = (cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY) if d.suffix == ".jpg" else ()
+        write_image(image, cv2.cvtColor(d.rgb, cv2.COLOR_RGB2BGR), quality)
     mask = normal = depth = None
     if d.source.depth is not None:
         depth = out_dir / "depths" / f"{name}{d.source.depth.suffix}"
-        try:
-            shutil.copyfile(d.source.depth, depth)
-        except OSError as e:
-            raise WriteError(depth, f"could not be written ({e.strerror})") from e
+        copy_file(d.source.depth, depth)
     if d.mask is not None:
         mask = out_dir / "masks" / f"{name}.png"
         write_image(mask, d.mask)
@@ -256,6 +315,7 @@ class LoadedScene:
     to_world: np.ndarray  # [4, 4] normalised -> source world similarity
     bbox: np.ndarray  # [2, 3] object bounds in normalised coordinates
     normalisation: str  # how the unit sphere was found (see ``normalisation``)
+    held_out: str  # why the held-out views are held out (``holdout_rule``)
     seconds: float  # wall time of loading
 
 
@@ -289,7 +349,7 @@ def load_scene(
     if not (np.isfinite(T).all() and np.isfinite(bbox).all() and np.all(bbox[1] > bbox[0])):
         raise InputError(src.root, f"non-finite or empty object bounds ({method}): check the cameras and bounds")
     return LoadedScene(src=src, train=train, test=test, to_world=T, bbox=bbox, normalisation=method,
-                       seconds=time.time() - t0)
+                       held_out=holdout_rule(src, cfg), seconds=time.time() - t0)
 
 
 def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, out_dir: Path,
@@ -318,7 +378,7 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
     scene = Scene(
         name=src.name, root=out_dir, views=views, bbox=bbox, to_world=T,
         background=None if cfg.background == "none" or not any(d.mask is not None for d in decoded) else cfg.background,
-        gt_mesh=gt_mesh, source=str(source), format=src.format,
+        gt_mesh=gt_mesh, source=str(source), format=src.format, held_out=loaded.held_out,
     )
     scene.save()
     progress(1.0, "scene prepared")
@@ -328,11 +388,16 @@ def write_prepared(loaded: LoadedScene, cfg: SceneConfig, source: str | Path, ou
         name=src.name, format=src.format, n_train=n_train, n_test=len(loaded.test), width=first.width,
         height=first.height, train_names=[v.name for v in views[:n_train]],
         has_masks=all(d.mask is not None for d in decoded), has_normals=all(v.normal is not None for v in views),
-        has_gt_mesh=gt_mesh is not None, normalisation=method, scale=scene.scale, bbox=bbox.tolist(),
+        has_gt_mesh=gt_mesh is not None, normalisation=method, held_out=loaded.held_out, scale=scene.scale,
+        bbox=bbox.tolist(),
         seconds=round(loaded.seconds + time.time() - t0, 3),
     )
     logger.info("prepared %s (%s): %d train / %d test views, %dx%d, %s normalisation, %.1f s", result.name,
                 result.format, result.n_train, result.n_test, result.width, result.height, method, result.seconds)
+    names = [d.source.name for d in loaded.test]
+    shown = ", ".join(names[:MAX_NAMES_LOGGED]) + (", ..." if len(names) > MAX_NAMES_LOGGED else "")
+    logger.info("%s: %d of %d views held out%s: %s", result.name, len(names), len(src.views),
+                f" ({shown})" if names else "", loaded.held_out)
     return result
 
 

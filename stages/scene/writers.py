@@ -33,15 +33,16 @@ def _w2c(scene: Scene, view: View) -> np.ndarray:
 
 
 def _write_rgb(view: View, path: Path, with_alpha: bool) -> None:
-    """Copy a view's image, as RGBA (alpha = mask) when asked and the view has a mask."""
+    """Copy a view's image, as RGBA (alpha = mask) when asked and the view has a mask; a prepared JPEG is decoded
+    into the PNG ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     mask = view.load_mask() if with_alpha else None
-    if mask is None:
+    if mask is None and view.image.suffix == path.suffix:
         shutil.copyfile(view.image, path)
         return
     bgr = cv2.imread(str(view.image), cv2.IMREAD_COLOR)
-    alpha = cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
-    write_image(path, np.dstack([bgr, alpha]))
+    alpha = None if mask is None else cv2.imread(str(view.mask), cv2.IMREAD_GRAYSCALE)
+    write_image(path, bgr if alpha is None else np.dstack([bgr, alpha]))
 
 
 def _write_extras(scene: Scene, view: View, folder: Path, normal_rel: Path, mask_path: Optional[Path]) -> None:
@@ -194,10 +195,12 @@ def _nums(values) -> str:
     return " ".join(repr(float(x)) for x in values)
 
 
-def write_colmap_model(scene: Scene, model: Path, points: Optional[np.ndarray] = None) -> Path:
+def write_colmap_model(scene: Scene, model: Path, points: Optional[np.ndarray] = None,
+                       keep_suffix: bool = False) -> Path:
     """COLMAP text model of the world cameras in ``model``: ``cameras.txt`` (one PINHOLE camera per view),
-    ``images.txt`` (world-to-camera quaternion and translation, image ``<name>.png``, no 2D points) and
-    ``points3D.txt`` (``points`` [N, 3] in world coordinates, grey, without tracks; empty when None)."""
+    ``images.txt`` (world-to-camera quaternion and translation, image ``<name>.png`` -- or with the suffix of the
+    view's prepared image when ``keep_suffix`` -- no 2D points) and ``points3D.txt`` (``points`` [N, 3] in world
+    coordinates, grey, without tracks; empty when None)."""
     model.mkdir(parents=True, exist_ok=True)
     cam_lines, img_lines = [], []
     for i, view in enumerate(_ordered(scene), start=1):
@@ -206,7 +209,8 @@ def write_colmap_model(scene: Scene, model: Path, points: Optional[np.ndarray] =
         w2c = _w2c(scene, view)
         qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
         t = w2c[:3, 3]
-        img_lines.append(f"{i} {_nums([qw, qx, qy, qz, *t])} {i} {view.name}.png\n")
+        suffix = view.image.suffix if keep_suffix else ".png"
+        img_lines.append(f"{i} {_nums([qw, qx, qy, qz, *t])} {i} {view.name}{suffix}\n")
     pts_lines = [] if points is None else [f"{j + 1} {_nums(p)} 128 128 128 0.5" for j, p in enumerate(points)]
     (model / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
     (model / "images.txt").write_text("\n".join(img_lines) + "\n")
