@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Idempotent set-up of a fresh machine: Debian libs, a .venv, the CPU torch build when no torch exists, the project.
+# Idempotent set-up of a fresh machine: Debian libs, a .venv, the report's three.js, the CPU torch build when no torch
+# exists, the project.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -16,6 +17,8 @@ if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
 fi
 
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+# three.js for the report's 3D viewer, into $VENV/share/surfacesplat/three (pinned, checked; a warning when unavailable).
+VENV="$VENV" bash scripts/fetch-three.sh
 stamp="$VENV/.surfacesplat-installed"
 if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then
     exit 0
