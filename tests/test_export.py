@@ -14,7 +14,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from stages.export.mesh import decimate
+from stages.export.mesh import decimate, with_colors
 from stages.export.run import ExportConfig, ExportInputs, run_export, write_results
 from stages.export.splat import SPLAT_DTYPE
 from stages.export.world import gaussians_to_world, mesh_to_world, rotate_sh
@@ -255,3 +255,11 @@ def test_decimate_keeps_the_shape():
     assert 400 <= len(small.faces) <= 500 and small.is_watertight
     np.testing.assert_allclose(np.linalg.norm(small.vertices, axis=1), RADIUS, rtol=0.03)
     assert decimate(mesh, 10**6) is mesh
+
+
+def test_decimate_carries_vertex_colors():
+    mesh = trimesh.creation.icosphere(4, radius=RADIUS)
+    small = decimate(with_colors(mesh, (mesh.vertices / RADIUS + 1) / 2), 500)  # colour = position on the sphere
+    expected = (small.vertices / np.linalg.norm(small.vertices, axis=1, keepdims=True) + 1) / 2
+    assert small.visual.kind == "vertex"
+    np.testing.assert_allclose(small.visual.vertex_colors[:, :3] / 255, expected, atol=0.05)

@@ -18,17 +18,21 @@ MESH_FORMATS: tuple[MeshFormat, ...] = ("ply", "obj", "glb")
 
 
 def decimate(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
-    """Quadric-error decimation (open3d, Garland-Heckbert) to about ``target_faces`` faces; unchanged when the mesh
-    already has no more."""
+    """Quadric-error decimation (open3d, Garland-Heckbert) to about ``target_faces`` faces, per-vertex colours
+    carried along; unchanged when the mesh already has no more."""
     if len(mesh.faces) <= target_faces:
         return mesh
     o3 = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
         o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
     )
+    colored = mesh.visual.kind == "vertex"
+    if colored:
+        o3.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0)
     out = o3.simplify_quadric_decimation(int(target_faces))
     out.remove_unreferenced_vertices()
-    return trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=False)
+    small = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=False)
+    return with_colors(small, np.clip(np.asarray(out.vertex_colors), 0, 1)) if colored else small
 
 
 @torch.no_grad()
