@@ -1,11 +1,14 @@
 """Report: one offline HTML page (and a markdown summary) comparing the methods / cycles of a scene.
 
-``out_dir/index.html`` holds a metrics table (one row per entry), the training curves of every ``log.csv`` as inline
-SVG, a grid of ground-truth vs rendered held-out views and shaded previews of the meshes (open3d ray casting, a few
-viewpoints around the object, the ground-truth mesh first when the scene has one). Images are PNG files under
-``out_dir/images/`` referenced relatively, CSS is inline, so the folder opens anywhere without a network.
-``out_dir/summary.md`` repeats the metrics table in markdown and lists the files. Missing inputs (no renders, no
-log, no mesh, unreadable metrics) are noted and skipped, never fatal.
+``out_dir/index.html`` holds an interactive 3D viewer of the final mesh and the others (three.js,
+``stages/report_viewer.py``), a metrics table (one row per entry), links to the result files, the training curves
+of every ``log.csv`` as inline SVG, a grid of ground-truth vs rendered held-out views and shaded previews of the
+meshes (open3d ray casting, a few viewpoints around the object, the ground-truth mesh first when the scene has one).
+Images are PNG files under ``out_dir/images/``, the viewer's scripts and data under ``out_dir/viewer/``, all
+referenced by relative paths; CSS is inline, so the folder opens anywhere without a network.
+``out_dir/summary.md`` repeats the metrics table in markdown and links the files. Paths of the inputs are shown
+relative to a root folder, never as absolute paths. Missing inputs (no renders, no log, no mesh, unreadable metrics)
+are noted and skipped, never fatal.
 """
 from __future__ import annotations
 
@@ -13,9 +16,10 @@ import csv
 import html
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -25,6 +29,7 @@ import trimesh
 from stages import logger
 from stages.common import ProgressFn, no_progress, write_image
 from stages.poses import average_up, look_at
+from stages.report_viewer import write_viewer
 from stages.scene.model import Scene, View
 
 MAX_TEST_VIEWS = 6  # held-out views shown in the image grid
@@ -54,6 +59,14 @@ class ReportEntry:
 
 
 @dataclass
+class ResultFile:
+    """A result file or folder the report links to."""
+
+    path: str  # relative to the report folder where it is read, e.g. "../mesh.ply" (a folder ends with "/")
+    description: str  # what it is, e.g. "final mesh (world frame)"
+
+
+@dataclass
 class ReportResult:
     """Key figures of the report."""
 
@@ -62,6 +75,7 @@ class ReportResult:
     n_plots: int  # training-curve plots drawn
     n_test_views: int  # held-out views in the image grid
     n_mesh_previews: int  # meshes previewed (ground truth included)
+    viewer: bool  # the 3D viewer was written (three.js available, a mesh to show)
     missing: list[str]  # inputs that were absent or unreadable
 
 
@@ -134,6 +148,11 @@ def fmt(v: Optional[float]) -> str:
     return "–" if v is None else f"{v:.4g}"
 
 
+def shown(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` (POSIX separators): how the report names an input, never absolutely."""
+    return Path(os.path.relpath(Path(path).absolute(), Path(root).absolute())).as_posix()
+
+
 # -- training curves -----------------------------------------------------------------------------------------------
 def read_log(path: Path) -> tuple[str, dict[str, np.ndarray]]:
     """(x column name, {column: [N] values}) of a CSV log; non-numeric cells become NaN. Raises OSError/ValueError."""
@@ -169,20 +188,33 @@ def plotted_columns(x_name: str, columns: dict[str, np.ndarray]) -> list[str]:
 COLORS = ("#1f6fb5", "#d9480f", "#2b8a3e", "#862e9c", "#e67700", "#0b7285", "#5c940d", "#a61e4d")
 
 
+def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    """About ``n`` round tick values (steps of 1, 2 or 5 times a power of ten) inside [lo, hi]."""
+    if not hi > lo:
+        return [lo]
+    raw = (hi - lo) / max(n - 1, 1)
+    step = 10 ** math.floor(math.log10(raw))
+    step *= next(m for m in (1, 2, 5, 10) if m * step >= raw)
+    first = math.ceil(lo / step - 1e-9) * step
+    return [round(first + k * step, 12) for k in range(int((hi - first) / step + 1e-9) + 1)]
+
+
 def svg_plot(
     series: list[tuple[str, np.ndarray, np.ndarray]],
     title: str,
     x_label: str,
     colors: Optional[list[str]] = None,
     legend: bool = True,
-    width: int = 290,
-    height: int = 160,
+    width: int = 380,
+    height: int = 240,
 ) -> str:
-    """A small inline-SVG line plot of one or more (label, x [N], y [N]) series on shared axes.
+    """An inline-SVG line plot of one or more (label, x [N], y [N]) series on shared axes, with grid lines, tick
+    labels on both axes and both axes named (``title`` names the y-axis).
 
-    The y-axis is logarithmic when all values are positive and span a decade or more; long series are thinned to
-    400 points. ``colors`` (one per series) default to a fixed palette; a legend is drawn below the axes when
-    ``legend`` and there are several series.
+    The y-axis is logarithmic when all values are positive and span a decade or more (ticks at powers of ten when
+    two or more fall inside, else at round values of log10); long series are thinned to 400 points. ``colors`` (one
+    per series) default to a fixed palette; a legend is drawn below the axes when ``legend`` and there are several
+    series.
     """
     colors = colors or [COLORS[k % len(COLORS)] for k in range(len(series))]
     clean = []
@@ -201,43 +233,56 @@ def svg_plot(
     def ty(y: np.ndarray) -> np.ndarray:
         return np.log10(y) if log else y
 
-    legend_h = 12 * len(clean) if legend and len(clean) > 1 else 0
-    left, right, top, bottom = 52, 10, 20, 28 + legend_h
+    legend_h = 14 * len(clean) if legend and len(clean) > 1 else 0
+    left, right, top, bottom = 62, 12, 22, 36 + legend_h
     x0, x1 = float(xs.min()), float(xs.max())
     y0, y1 = float(ty(ys).min()), float(ty(ys).max())
+    if y1 > y0:  # a little room above and below the curves
+        y0, y1 = y0 - 0.04 * (y1 - y0), y1 + 0.04 * (y1 - y0)
     x1, y1 = (x1 if x1 > x0 else x0 + 1), (y1 if y1 > y0 else y0 + 1)
     h, w = height - bottom, width - right
 
-    def ylab(v: float) -> str:
-        return fmt(10**v if log else v)
+    def px(x: Any) -> Any:
+        return left + (x - x0) / (x1 - x0) * (w - left)
 
+    def py(y: Any) -> Any:
+        return top + (1 - (y - y0) / (y1 - y0)) * (h - top)
+
+    decades = [float(k) for k in range(math.ceil(y0), math.floor(y1) + 1)]
+    y_ticks = decades if log and len(decades) >= 2 else nice_ticks(y0, y1)
     parts = [
         f'<svg class="plot" width="{width}" height="{height}" viewBox="0 0 {width} {height}" '
         f'xmlns="http://www.w3.org/2000/svg" role="img" aria-label="{html.escape(title)}">',
-        f'<rect x="{left}" y="{top}" width="{w - left}" height="{h - top}" fill="#fafafa" stroke="#ccc"/>',
-        f'<text x="{width / 2}" y="13" text-anchor="middle" class="pt">{html.escape(title)}'
-        f'{" (log)" if log else ""}</text>',
-        f'<text x="{left - 4}" y="{top + 8}" text-anchor="end" class="pl">{ylab(y1)}</text>',
-        f'<text x="{left - 4}" y="{h}" text-anchor="end" class="pl">{ylab(y0)}</text>',
-        f'<text x="{left}" y="{h + 12}" class="pl">{fmt(x0)}</text>',
-        f'<text x="{w}" y="{h + 12}" text-anchor="end" class="pl">{fmt(x1)}</text>',
-        f'<text x="{(left + w) / 2}" y="{h + 24}" text-anchor="middle" class="pl">{html.escape(x_label)}</text>',
+        f'<rect x="{left}" y="{top}" width="{w - left}" height="{h - top}" fill="#fafafa" stroke="#bbb"/>',
+        f'<text x="{(left + w) / 2}" y="15" text-anchor="middle" class="pt">{html.escape(title)}'
+        f'{" (log scale)" if log else ""}</text>',
     ]
+    for t in y_ticks:
+        y = py(t)
+        parts.append(f'<line x1="{left}" y1="{y:.1f}" x2="{w}" y2="{y:.1f}" class="gl"/>')
+        parts.append(f'<text x="{left - 4}" y="{y + 3.5:.1f}" text-anchor="end" class="pl">'
+                     f'{fmt(10**t if log else t)}</text>')  # fmt: skip
+    for t in nice_ticks(x0, x1):
+        x = px(t)
+        parts.append(f'<line x1="{x:.1f}" y1="{top}" x2="{x:.1f}" y2="{h}" class="gl"/>')
+        parts.append(f'<text x="{x:.1f}" y="{h + 13}" text-anchor="middle" class="pl">{fmt(t)}</text>')
+    parts.append(f'<text x="{(left + w) / 2}" y="{h + 27}" text-anchor="middle" class="pa">'
+                 f'{html.escape(x_label)}</text>')  # fmt: skip
+    parts.append(f'<text transform="translate(12 {(top + h) / 2}) rotate(-90)" text-anchor="middle" class="pa">'
+                 f'{html.escape(title)}</text>')  # fmt: skip
     for k, (label, color, x, y) in enumerate(clean):
-        px = left + (x - x0) / (x1 - x0) * (w - left)
-        py = top + (1 - (ty(y) - y0) / (y1 - y0)) * (h - top)
-        points = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px, py))
-        parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.5" points="{points}"/>')
+        points = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px(x), py(ty(y))))
+        parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.6" points="{points}"/>')
         if legend_h:
-            ly = h + 36 + 12 * k
+            ly = h + 44 + 14 * k
             parts.append(
-                f'<line x1="{left}" y1="{ly - 3}" x2="{left + 14}" y2="{ly - 3}" stroke="{color}" stroke-width="2"/>'
+                f'<line x1="{left}" y1="{ly - 4}" x2="{left + 16}" y2="{ly - 4}" stroke="{color}" stroke-width="2"/>'
             )
-            parts.append(f'<text x="{left + 18}" y="{ly}" class="pl">{html.escape(label)}</text>')
+            parts.append(f'<text x="{left + 20}" y="{ly}" class="pl">{html.escape(label)}</text>')
     return "".join(parts) + "</svg>"
 
 
-def curves_section(entries: list[ReportEntry], missing: list[str]) -> tuple[str, int]:
+def curves_section(entries: list[ReportEntry], missing: list[str], root: Path) -> tuple[str, int]:
     """HTML of the training curves, one plot per (log title, column) with a line per entry; and the plot count."""
     groups: dict[str, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]] = {}  # title -> column -> series
     x_names: dict[str, str] = {}
@@ -247,7 +292,8 @@ def curves_section(entries: list[ReportEntry], missing: list[str]) -> tuple[str,
             try:
                 x_name, cols = read_log(path)
             except (OSError, ValueError) as err:
-                missing.append(f"{e.label}: {title} log {path} ({err})")
+                why = err.strerror if isinstance(err, OSError) and err.strerror else err  # without the full path
+                missing.append(f"{e.label}: {title} log {shown(path, root)} ({why})")
                 continue
             x_names.setdefault(title, x_name)
             for c in plotted_columns(x_name, cols):
@@ -357,13 +403,17 @@ table{border-collapse:collapse;font-size:13px} th,td{border:1px solid #ddd;paddi
 th{background:#f2f4f7;max-width:92px;font-weight:600} td:first-child,th:first-child{text-align:left;white-space:nowrap}
 td.best{font-weight:bold;background:#e8f4e8}
 .plots{display:flex;flex-wrap:wrap;gap:6px}
-.plot .pt{font-size:12px;font-weight:600} .plot .pl{font-size:10px;fill:#555}
+.plot .pt{font-size:13px;font-weight:600} .plot .pl{font-size:11px;fill:#444} .plot .pa{font-size:12px;fill:#222}
+.plot .gl{stroke:#e3e3e3;stroke-width:1}
 .grid td,.grid th{border:none;padding:2px;text-align:center;vertical-align:middle;background:none}
 .grid img{display:block;width:200px;height:auto;image-rendering:auto} .meshes img{width:240px}
 .grid td.label{text-align:right;font-size:12px;padding-right:8px;max-width:140px;white-space:normal}
 .missing{display:flex;align-items:center;justify-content:center;width:200px;height:150px;background:#f4f4f4;
 color:#999;font-size:12px} .note{color:#a60;font-size:12px}
 .key{font-size:12px;margin-right:16px} .key span{display:inline-block;width:18px;height:3px;margin:0 5px 3px 0}
+.viewer{display:inline-block;border:1px solid #ddd} .viewer-canvas{background:#fff}
+.viewer-bar{font-size:13px;padding:6px 8px;background:#f6f7f9;border-top:1px solid #ddd}
+.viewer-off{color:#a60;font-size:12px;padding:8px} .files{font-size:13px;line-height:1.7} .files code{margin-right:8px}
 """
 
 
@@ -403,10 +453,12 @@ def metrics_section(entries: list[ReportEntry], rows: list[dict[str, float]], co
     return out + "<p class='meta'>mesh distances in the source's world units; bold = best of the column</p>"
 
 
-def views_section(scene: Scene, entries: list[ReportEntry], out_dir: Path, missing: list[str]) -> tuple[str, int]:
+def views_section(
+    scene: Scene, entries: list[ReportEntry], out_dir: Path, missing: list[str], root: Path
+) -> tuple[str, int]:
     """HTML grid of up to MAX_TEST_VIEWS held-out views: ground truth, then each entry's render; and the row count."""
     with_renders = [(i, e) for i, e in enumerate(entries) if e.renders is not None]
-    missing += [f"{e.label}: renders {e.renders}" for _, e in with_renders if not Path(e.renders).is_dir()]
+    missing += [f"{e.label}: renders {shown(e.renders, root)}" for _, e in with_renders if not Path(e.renders).is_dir()]
     test = scene.test_views
     if not test:
         return '<p class="note">the scene has no held-out views</p>', 0
@@ -428,22 +480,24 @@ def views_section(scene: Scene, entries: list[ReportEntry], out_dir: Path, missi
     return f"{head}<div class='scroll'><table class='grid'>{grid}</table></div>", len(picked)
 
 
-def meshes_section(scene: Scene, entries: list[ReportEntry], out_dir: Path, missing: list[str]) -> tuple[str, int]:
-    """HTML table of shaded mesh previews (ground truth first), one row per mesh; and the number of meshes shown."""
+def load_meshes(
+    scene: Scene, entries: list[ReportEntry], missing: list[str], root: Path
+) -> list[tuple[str, str, trimesh.Trimesh]]:
+    """(label, file tag, mesh) of the ground truth (when the scene has one) and of every entry with a readable mesh."""
     candidates = [("ground truth", "gt", scene.gt_mesh)] if scene.gt_mesh is not None else []
     candidates += [(e.label, f"e{i}", e.mesh) for i, e in enumerate(entries) if e.mesh is not None]
     meshes = []
     for label, tag, path in candidates:
         mesh = load_mesh(path)
         if mesh is None:
-            missing.append(f"{label}: mesh {path}")
+            missing.append(f"{label}: mesh {shown(path, root)}")
         else:
             meshes.append((label, tag, mesh))
-    if not meshes:
-        return '<p class="note">no meshes</p>', 0
-    box = np.clip(meshes[0][2].bounds, scene.bbox[0], scene.bbox[1])  # frame the GT (or first) mesh, same for all
-    box = box if np.all(box[1] > box[0]) else scene.bbox
-    cams = preview_cameras(scene, box)
+    return meshes
+
+
+def meshes_section(meshes: list[tuple[str, str, trimesh.Trimesh]], cams: list[View], out_dir: Path) -> str:
+    """HTML table of shaded previews of ``meshes`` from ``cams``, one row per mesh."""
     rows = ""
     for label, tag, mesh in meshes:
         cells = ""
@@ -453,62 +507,95 @@ def meshes_section(scene: Scene, entries: list[ReportEntry], out_dir: Path, miss
             cells += f"<td>{img_tag(rel, f'{label} view {k}')}</td>"
         stats = f"{len(mesh.vertices):,} vertices<br>{len(mesh.faces):,} faces"
         rows += f"<tr><td class='label'><b>{html.escape(label)}</b><br>{stats}</td>{cells}</tr>"
-    return f"<div class='scroll'><table class='grid meshes'>{rows}</table></div>", len(meshes)
+    return f"<div class='scroll'><table class='grid meshes'>{rows}</table></div>"
+
+
+def files_section(files: list[ResultFile]) -> str:
+    """HTML list of links to the result files and the report's summary."""
+    items = "".join(
+        f"<li><a href='{html.escape(f.path)}'><code>{html.escape(f.path)}</code></a> {html.escape(f.description)}</li>"
+        for f in [*files, ResultFile("summary.md", "this report in markdown, with the inputs of every row")]
+    )
+    return f"<ul class='files'>{items}</ul>"
 
 
 # -- stage ---------------------------------------------------------------------------------------------------------
 def run_report(
-    scene_dir: Path, entries: list[ReportEntry], out_dir: Path, progress: ProgressFn = no_progress
+    scene_dir: Path,
+    entries: list[ReportEntry],
+    out_dir: Path,
+    files: Sequence[ResultFile] = (),
+    root: Optional[Path] = None,
+    progress: ProgressFn = no_progress,
 ) -> ReportResult:
-    """Write ``out_dir/index.html`` (+ ``images/``) and ``out_dir/summary.md`` for ``entries`` of a prepared scene.
+    """Write ``out_dir/index.html`` (+ ``images/``, ``viewer/``) and ``out_dir/summary.md`` for ``entries`` of a
+    prepared scene.
 
     Args:
         scene_dir: prepared scene folder (test views, ground-truth mesh, bbox).
-        entries: the rows to compare (metrics, mesh, renders, logs; missing parts are noted and skipped).
+        entries: the rows to compare (metrics, mesh, renders, logs; missing parts are noted and skipped); the last
+            one with a mesh is the final result, shown first in the 3D viewer.
         out_dir: output folder (created when absent).
+        files: result files to link, by paths relative to where the report is read (they need not exist yet).
+        root: inputs are named relative to this folder (default: the parent of ``out_dir``).
         progress: progress callback.
 
     Returns:
-        Key figures: rows, metric columns, plots, image-grid views, mesh previews and what was missing.
+        Key figures: rows, metric columns, plots, image-grid views, mesh previews, viewer and what was missing.
     """
     out_dir = Path(out_dir)
+    root = Path(root) if root is not None else out_dir.parent
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     scene = Scene.load(Path(scene_dir))
     missing: list[str] = []
 
     progress(0.0, "report: metrics")
-    missing += [f"{e.label}: metrics {e.metrics}" for e in entries if not Path(e.metrics).is_file()]
+    missing += [f"{e.label}: metrics {shown(e.metrics, root)}" for e in entries if not Path(e.metrics).is_file()]
     rows = [read_metrics(e.metrics) for e in entries]
     columns = metric_columns(rows)
     progress(0.2, "report: training curves")
-    curves, n_plots = curves_section(entries, missing)
+    curves, n_plots = curves_section(entries, missing, root)
     progress(0.4, "report: held-out views")
-    views, n_views = views_section(scene, entries, out_dir, missing)
-    progress(0.6, "report: mesh previews")
-    meshes, n_meshes = meshes_section(scene, entries, out_dir, missing)
+    views, n_views = views_section(scene, entries, out_dir, missing, root)
+    progress(0.6, "report: mesh previews and viewer")
+    meshes = load_meshes(scene, entries, missing, root)
+    previews, viewer, has_viewer = '<p class="note">no meshes</p>', '<p class="note">no mesh to view</p>', False
+    if meshes:
+        box = np.clip(meshes[0][2].bounds, scene.bbox[0], scene.bbox[1])  # frame the GT (or first) mesh, same for all
+        box = box if np.all(box[1] > box[0]) else scene.bbox
+        cams = preview_cameras(scene, box)
+        previews = meshes_section(meshes, cams, out_dir)
+        final = [(label, mesh) for label, _, mesh in meshes]
+        final.insert(0, final.pop())  # the last entry's mesh first (the GT when no entry has one)
+        center, radius = box.mean(axis=0), 0.5 * float(np.linalg.norm(box[1] - box[0]))
+        viewer, has_viewer = write_viewer(final, cams[0], center, radius, out_dir)
 
     notes = "".join(f"<li>{html.escape(m)}</li>" for m in missing)
+    source = f", source {html.escape(scene.source)}" if scene.source else ""
     page = (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
         f"<title>SurfaceSplat report: {html.escape(scene.name)}</title><style>{CSS}</style></head><body>"
         f"<h1>SurfaceSplat report: {html.escape(scene.name)}</h1>"
         f"<p class='meta'>{len(scene.train_views)} training views, {len(scene.test_views)} held-out views, "
-        f"format {html.escape(scene.format or '?')}, source {html.escape(scene.source or str(scene.root))}</p>"
+        f"format {html.escape(scene.format or '?')}{source}</p>"
+        f"<h2>Final mesh</h2>{viewer}"
         f"<h2>Metrics</h2>{metrics_section(entries, rows, columns)}"
-        f"<h2>Training curves</h2>{curves}<h2>Held-out views</h2>{views}<h2>Meshes</h2>{meshes}"
+        f"<h2>Files</h2>{files_section(list(files))}"
+        f"<h2>Training curves</h2>{curves}<h2>Held-out views</h2>{views}<h2>Mesh previews</h2>{previews}"
         + (f"<h2>Missing inputs</h2><ul class='note'>{notes}</ul>" if missing else "")
         + "</body></html>"
     )
     (out_dir / "index.html").write_text(page, encoding="utf-8")
-    write_summary(out_dir, scene, entries, rows, columns, missing)
+    write_summary(out_dir, scene, entries, rows, columns, list(files), missing, root)
     progress(1.0, "report: done")
-    logger.info("report written to %s (%d rows, %d plots, %d meshes)", out_dir, len(entries), n_plots, n_meshes)
+    logger.info("report written to %s (%d rows, %d plots, %d meshes)", out_dir, len(entries), n_plots, len(meshes))
     return ReportResult(
         n_entries=len(entries),
         metrics=columns,
         n_plots=n_plots,
         n_test_views=n_views,
-        n_mesh_previews=n_meshes,
+        n_mesh_previews=len(meshes),
+        viewer=has_viewer,
         missing=missing,
     )
 
@@ -519,26 +606,30 @@ def write_summary(
     entries: list[ReportEntry],
     rows: list[dict[str, float]],
     columns: list[str],
+    files: list[ResultFile],
     missing: list[str],
+    root: Path,
 ) -> Path:
-    """``summary.md``: the metrics table in markdown, the input artifacts of each entry and the report's files."""
+    """``summary.md``: the metrics table in markdown, links to the result files and the report's own files, and the
+    input artifacts of each entry (relative to ``root``)."""
     lines = [f"# SurfaceSplat report: {scene.name}", ""]
     if columns:
         lines += ["| method | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
         lines += [f"| {e.label} | " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for e, r in zip(entries, rows)]
     else:
         lines.append("No metrics.")
-    lines += ["", "## Inputs", ""]
+    lines += ["", "## Results", ""] + [f"- [`{f.path}`]({f.path}): {f.description}" for f in files]
+    report_files = {p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*") if p.is_file()} | {"summary.md"}
+    lines += ["", "## Report files", ""] + [f"- [`{f}`]({f})" for f in sorted(report_files)]
+    lines += ["", "## Inputs", "", f"Paths relative to the folder `{root.name}/` (the scene's folder of the workdir).", ""]
     for e in entries:
-        parts = [f"metrics `{e.metrics}`"]
-        parts += [f"mesh `{e.mesh}`"] if e.mesh is not None else []
-        parts += [f"renders `{e.renders}`"] if e.renders is not None else []
-        parts += [f"{title} log `{p}`" for title, p in e.logs.items()]
+        parts = [f"metrics `{shown(e.metrics, root)}`"]
+        parts += [f"mesh `{shown(e.mesh, root)}`"] if e.mesh is not None else []
+        parts += [f"renders `{shown(e.renders, root)}`"] if e.renders is not None else []
+        parts += [f"{title} log `{shown(p, root)}`" for title, p in e.logs.items()]
         lines.append(f"- **{e.label}**: " + ", ".join(parts))
     if missing:
         lines += ["", "## Missing inputs", ""] + [f"- {m}" for m in missing]
-    files = {p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*") if p.is_file()} | {"summary.md"}
-    lines += ["", "## Files", ""] + [f"- `{f}`" for f in sorted(files)]
     path = out_dir / "summary.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
