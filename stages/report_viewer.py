@@ -59,8 +59,8 @@ VIEWER_JS = r"""
   var camera = new THREE.PerspectiveCamera(view.fov, width / height, view.radius / 100, view.radius * 100);
   camera.up.fromArray(view.up);
   camera.position.fromArray(view.eye);
-  scene.add(new THREE.HemisphereLight(0xffffff, 0x556070, 0.55));
-  var light = new THREE.DirectionalLight(0xffffff, 0.75);
+  scene.add(new THREE.HemisphereLight(0xffffff, 0x606878, 0.5));
+  var light = new THREE.DirectionalLight(0xffffff, 0.6);
   light.position.set(0.3, 0.6, 1.0);  // from above right of the viewer: follows the camera
   camera.add(light);
   scene.add(camera);
@@ -76,7 +76,7 @@ VIEWER_JS = r"""
     var index = m.index_bytes === 2 ? new Uint16Array(bytes(m.index)) : new Uint32Array(bytes(m.index));
     g.setIndex(new THREE.BufferAttribute(index, 1));
     var mat = new THREE.MeshStandardMaterial({color: m.colors ? 0xffffff : 0xb8c2dc, vertexColors: !!m.colors,
-                                              roughness: 0.85, metalness: 0.0, side: THREE.DoubleSide});
+                                              roughness: 1.0, metalness: 0.0, side: THREE.DoubleSide});
     return new THREE.Mesh(g, mat);
   });
   var select = document.getElementById("viewer-mesh"), wire = document.getElementById("viewer-wire");
@@ -179,7 +179,8 @@ def write_viewer(
     scripts = "".join(f'<script src="viewer/{name}"></script>'
                       for name in ("three.min.js", "OrbitControls.js", "meshes.js", "viewer.js"))  # fmt: skip
     return (
-        f'<div id="viewer" class="viewer"><div class="viewer-canvas" style="width:{width}px;height:{height}px"></div>'
+        f'<div id="viewer" class="viewer" style="width:{width}px">'
+        f'<div class="viewer-canvas" style="width:{width}px;height:{height}px"></div>'
         f'<div class="viewer-bar"><select id="viewer-mesh">{options}</select> '
         '<label><input type="checkbox" id="viewer-wire"> wireframe</label> '
         '<button type="button" id="viewer-reset">reset view</button> '
