@@ -203,7 +203,7 @@ class SurfaceSplatCycle(_Published):
         return {"cycles": self.n_cycles}
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
-        from stages.report import ReportEntry, run_report
+        from stages.report import ReportEntry, ResultFile, run_report
 
         entries = [
             ReportEntry(
@@ -222,7 +222,15 @@ class SurfaceSplatCycle(_Published):
         hull_mesh = self.inp("hull") / "mesh.ply"
         entries.insert(0, ReportEntry(label="Visual hull (mask carving)", metrics=self.inp("eval_hull") / "metrics.json",
                                       mesh=hull_mesh if hull_mesh.exists() else None))  # fmt: skip
-        return run_report(self.scene_dir_path, entries, out_dir / "report", progress=progress)
+        files = [  # what publish() puts beside report/ in result/
+            ResultFile("../mesh.ply", "final mesh, world frame (MeshLab, Blender, CloudCompare)"),
+            ResultFile("../gaussians.ply", "final Gaussians, world frame, standard 3DGS layout (splat viewers)"),
+            ResultFile("../transform.json", "normalised -> world similarity and the world cameras"),
+            ResultFile("../metrics.json", f"metrics of cycle {self.n_cycles}"),
+            ResultFile("../renders/", f"held-out views rendered by the cycle-{self.n_cycles} Gaussians"),
+        ]
+        return run_report(self.scene_dir_path, entries, out_dir / "report", files=files, root=self.scene_root,
+                          progress=progress)  # fmt: skip
 
     @property
     def scene_dir_path(self) -> Path:

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_report import linked_files
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -42,6 +44,11 @@ def test_one_cycle_outputs(one_cycle: Path) -> None:
     assert {"PrepareScene", "SparsePoints", "CoarseSDF", "ExtractMesh", "SamplePoints", "TrainGaussians",
             "ExpandPoses", "RenderNovelViews", "FineSDF", "Evaluate", "SurfaceSplatCycle"} <= stages
     assert not list(one_cycle.glob("demo/*/*.partial"))
+    report = result / "report"
+    links = linked_files(report)
+    assert {"../mesh.ply", "../gaussians.ply", "../transform.json", "../metrics.json", "../renders/"} <= set(links)
+    assert all((report / link).exists() for link in links), [link for link in links if not (report / link).exists()]
+    assert str(one_cycle) not in (report / "index.html").read_text() + (report / "summary.md").read_text()
 
 
 def test_export_reuses_the_cycle_and_writes_world_frame_files(one_cycle: Path) -> None:
