@@ -211,6 +211,7 @@ class SurfaceSplatCycle(_Published):
                 metrics=self.inp(f"eval_{k}") / "metrics.json",
                 mesh=self.inp(f"fine_{k}") / "mesh.ply",
                 renders=self.inp(f"gaussians_{k}") / "renders" / "test",
+                sdf=self.inp(f"fine_{k}") / "sdf.h5",
                 logs={
                     "fine SDF": self.inp(f"fine_{k}") / "log.csv",
                     "3DGS": self.inp(f"gaussians_{k}") / "log.csv",

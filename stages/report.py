@@ -56,6 +56,7 @@ class ReportEntry:
     mesh: Optional[Path] = None  # mesh to preview
     renders: Optional[Path] = None  # folder of <test view name>.png renders
     logs: dict[str, Path] = field(default_factory=dict)  # curve title -> log.csv (first column = iteration)
+    sdf: Optional[Path] = None  # sdf.h5 (color.pt beside it) whose colour network colours the mesh in the 3D viewer
 
 
 @dataclass
@@ -480,26 +481,27 @@ def views_section(
     return f"{head}<div class='scroll'><table class='grid'>{grid}</table></div>", len(picked)
 
 
-def load_meshes(
-    scene: Scene, entries: list[ReportEntry], missing: list[str], root: Path
-) -> list[tuple[str, str, trimesh.Trimesh]]:
-    """(label, file tag, mesh) of the ground truth (when the scene has one) and of every entry with a readable mesh."""
-    candidates = [("ground truth", "gt", scene.gt_mesh)] if scene.gt_mesh is not None else []
-    candidates += [(e.label, f"e{i}", e.mesh) for i, e in enumerate(entries) if e.mesh is not None]
+MeshRow = tuple[str, str, trimesh.Trimesh, Optional[Path]]  # label, file tag, mesh, sdf.h5 that colours it (or None)
+
+
+def load_meshes(scene: Scene, entries: list[ReportEntry], missing: list[str], root: Path) -> list[MeshRow]:
+    """The ground truth (when the scene has one) and every entry with a readable mesh."""
+    candidates = [("ground truth", "gt", scene.gt_mesh, None)] if scene.gt_mesh is not None else []
+    candidates += [(e.label, f"e{i}", e.mesh, e.sdf) for i, e in enumerate(entries) if e.mesh is not None]
     meshes = []
-    for label, tag, path in candidates:
+    for label, tag, path, sdf in candidates:
         mesh = load_mesh(path)
         if mesh is None:
             missing.append(f"{label}: mesh {shown(path, root)}")
         else:
-            meshes.append((label, tag, mesh))
+            meshes.append((label, tag, mesh, sdf))
     return meshes
 
 
-def meshes_section(meshes: list[tuple[str, str, trimesh.Trimesh]], cams: list[View], out_dir: Path) -> str:
+def meshes_section(meshes: list[MeshRow], cams: list[View], out_dir: Path) -> str:
     """HTML table of shaded previews of ``meshes`` from ``cams``, one row per mesh."""
     rows = ""
-    for label, tag, mesh in meshes:
+    for label, tag, mesh, _ in meshes:
         cells = ""
         for k, img in enumerate(shade_mesh(mesh, cams)):
             rel = f"images/mesh_{tag}_{k}.png"
@@ -565,7 +567,7 @@ def run_report(
         box = box if np.all(box[1] > box[0]) else scene.bbox
         cams = preview_cameras(scene, box)
         previews = meshes_section(meshes, cams, out_dir)
-        final = [(label, mesh) for label, _, mesh in meshes]
+        final = [(label, mesh, sdf) for label, _, mesh, sdf in meshes]
         final.insert(0, final.pop())  # the last entry's mesh first (the GT when no entry has one)
         center, radius = box.mean(axis=0), 0.5 * float(np.linalg.norm(box[1] - box[0]))
         viewer, has_viewer = write_viewer(final, cams[0], center, radius, out_dir)

@@ -1,10 +1,11 @@
 """The report's interactive 3D viewer: the final mesh (and the others of the report) in three.js, offline.
 
 ``write_viewer`` copies the pinned three.js (classic scripts, put in place by ``scripts/fetch-three.sh``) into
-``out_dir/viewer/``, writes the decimated meshes as base64 typed arrays into ``viewer/meshes.js`` and the viewer
-code into ``viewer/viewer.js``, all loaded by classic ``<script src>`` tags: a ``file://`` page may run those, while
-browsers block its ``fetch()`` / XHR and ES-module imports of other ``file://`` URLs. Without three.js the report
-still writes and its viewer section says why it is missing (one warning).
+``out_dir/viewer/``, writes the meshes (decimated; coloured by their SDF's colour network where one is given) as
+base64 typed arrays into ``viewer/meshes.js`` and the viewer code into ``viewer/viewer.js``, all loaded by classic
+``<script src>`` tags: a ``file://`` page may run those, while browsers block its ``fetch()`` / XHR and ES-module
+imports of other ``file://`` URLs. Without three.js the report still writes and its viewer section says why it is
+missing (one warning).
 """
 from __future__ import annotations
 
@@ -16,12 +17,14 @@ import os
 import shutil
 import sys
 from pathlib import Path
+from typing import Optional
 import numpy as np
 import trimesh
 
 from stages import logger
-from stages.export.mesh import decimate
+from stages.export.mesh import decimate, vertex_colors, with_colors
 from stages.scene.model import View
+from stages.sdf.model import load_model
 
 THREE_DIR_ENV = "SURFACESPLAT_THREE_DIR"  # overrides where three.js is looked for
 THREE_FILES = ("three.min.js", "OrbitControls.js", "LICENSE")  # what scripts/fetch-three.sh keeps, copied as they are
@@ -108,10 +111,23 @@ def b64(a: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode("ascii")
 
 
-def mesh_record(label: str, mesh: trimesh.Trimesh, max_faces: int) -> dict:
-    """The viewer's JSON of one mesh, decimated to about ``max_faces``: base64 float32 positions, int8 normals,
-    uint8 RGB vertex colours (None when the mesh has none) and uint16/uint32 triangle indices."""
-    mesh = decimate(mesh, max_faces)
+def viewer_mesh(mesh: trimesh.Trimesh, max_faces: int, sdf: Optional[Path]) -> trimesh.Trimesh:
+    """``mesh`` decimated to about ``max_faces`` and, given an ``sdf.h5`` (``color.pt`` beside it), coloured by
+    that SDF's colour network (head-on colour, as ``export`` does); else with its own colours, if any."""
+    small = decimate(mesh, max_faces)
+    if sdf is None:
+        return small
+    try:
+        model = load_model(Path(sdf), Path(sdf).with_name("color.pt"))
+    except Exception as e:  # missing, truncated or foreign files raise many types (h5py, torch)
+        logger.warning("report: viewer mesh not coloured: cannot load %s (%s)", sdf, e)
+        return small
+    return with_colors(small, vertex_colors(model, np.asarray(small.vertices)))
+
+
+def mesh_record(label: str, mesh: trimesh.Trimesh) -> dict:
+    """The viewer's JSON of one mesh: base64 float32 positions, int8 normals, uint8 RGB vertex colours (None when
+    the mesh has none) and uint16/uint32 triangle indices."""
     normals = np.round(np.clip(mesh.vertex_normals, -1, 1) * 127).astype(np.int8)  # [V, 3]
     colors = None
     if mesh.visual.kind == "vertex":
@@ -142,12 +158,17 @@ def view_record(camera: View, center: np.ndarray, radius: float) -> dict:
 
 
 def write_viewer(
-    meshes: list[tuple[str, trimesh.Trimesh]], camera: View, center: np.ndarray, radius: float, out_dir: Path
+    meshes: list[tuple[str, trimesh.Trimesh, Optional[Path]]],
+    camera: View,
+    center: np.ndarray,
+    radius: float,
+    out_dir: Path,
 ) -> tuple[str, bool]:
     """Write ``out_dir/viewer/`` and return the HTML of the viewer section.
 
     Args:
-        meshes: (label, mesh) pairs, the final mesh first (the one shown at start, with the most faces).
+        meshes: (label, mesh, sdf.h5 that colours it or None), the final mesh first (shown at start, with the
+            most faces).
         camera: the start view (an OpenCV camera looking at ``center``).
         center: [3] centre of the objects' bounding sphere, the point the view orbits.
         radius: radius of that sphere.
@@ -167,8 +188,8 @@ def write_viewer(
     folder.mkdir(parents=True, exist_ok=True)
     for name in THREE_FILES:
         shutil.copyfile(source / name, folder / name)
-    records = [mesh_record(label, mesh, FINAL_FACES if k == 0 else OTHER_FACES)
-               for k, (label, mesh) in enumerate(meshes)]  # fmt: skip
+    records = [mesh_record(label, viewer_mesh(mesh, FINAL_FACES if k == 0 else OTHER_FACES, sdf))
+               for k, (label, mesh, sdf) in enumerate(meshes)]  # fmt: skip
     data = {"view": view_record(camera, center, radius), "meshes": records}
     (folder / "meshes.js").write_text(f"window.SURFACESPLAT_MESHES = {json.dumps(data)};\n", encoding="utf-8")
     (folder / "viewer.js").write_text(VIEWER_JS.lstrip(), encoding="utf-8")

@@ -23,10 +23,11 @@ import trimesh
 
 from stages.export.mesh import with_colors
 from stages.poses import look_at
-from stages.report import ReportEntry, ResultFile, nice_ticks, plotted_columns, read_log, read_metrics, run_report
-from stages.report import svg_plot
+from stages.report import (ReportEntry, ResultFile, nice_ticks, plotted_columns, read_log, read_metrics, run_report,
+                           svg_plot)
 from stages.report_viewer import THREE_DIR_ENV, THREE_FILES, three_dir
 from stages.scene.model import Scene, View
+from tests.test_export import tiny_sdf
 
 REPO = Path(__file__).resolve().parent.parent
 RESULT_FILES = [ResultFile("../mesh.ply", "final mesh"), ResultFile("../metrics.json", "metrics"),
@@ -141,6 +142,16 @@ class Links(HTMLParser):
         self.links += [v for k, v in attrs if k in ("href", "src") and v]
 
 
+def viewer_data(out: Path) -> dict:
+    """The JSON of ``viewer/meshes.js``."""
+    return json.loads(re.search(r"= (.*);$", (out / "viewer" / "meshes.js").read_text().strip()).group(1))
+
+
+def decoded(record: dict, key: str, dtype: type) -> np.ndarray:
+    """[N, 3] array of a base64 field of a viewer mesh."""
+    return np.frombuffer(base64.b64decode(record[key]), dtype).reshape(-1, 3)
+
+
 def linked_files(out: Path) -> list[str]:
     """Links of index.html and summary.md (relative to the report folder)."""
     parser = Links()
@@ -160,12 +171,11 @@ def test_report_full(tmp_path, stub_three):
     assert srcs and all((out / s).is_file() for s in srcs)  # relative links into out_dir/images
     assert result.n_test_views == 3 and result.n_mesh_previews == 3  # GT mesh + two entries
     assert result.viewer and all((out / "viewer" / name).is_file() for name in THREE_FILES)
-    data = json.loads(re.search(r"= (.*);$", (out / "viewer" / "meshes.js").read_text().strip()).group(1))
+    data = viewer_data(out)
     assert [m["label"] for m in data["meshes"]] == ["cycle 2", "ground truth", "cycle 1"]  # the final mesh first
     final = data["meshes"][0]
-    positions = np.frombuffer(base64.b64decode(final["positions"]), np.float32).reshape(-1, 3)
-    faces = np.frombuffer(base64.b64decode(final["index"]), np.uint16).reshape(-1, 3)
-    colors = np.frombuffer(base64.b64decode(final["colors"]), np.uint8).reshape(-1, 3)
+    positions, faces = decoded(final, "positions", np.float32), decoded(final, "index", np.uint16)
+    colors = decoded(final, "colors", np.uint8)
     assert len(positions) == len(colors) == final["n_vertices"] and len(faces) == final["n_faces"] == 192
     assert np.allclose(positions.max(0), [0.5, 0.4, 0.3]) and colors.max() == 255 and faces.max() < len(positions)
     assert data["meshes"][1]["colors"] is None  # the GT sphere has no colours
@@ -180,6 +190,21 @@ def test_report_full(tmp_path, stub_three):
     assert "| method | chamfer |" in summary and "| cycle 2 | 0.0101 |" in summary and "(index.html)" in summary
     assert "metrics `b/metrics.json`" in summary  # inputs relative to the root
     assert result.metrics[0] == "chamfer" and "psnr_f" not in result.metrics
+
+
+def test_viewer_colours_from_the_sdf(tmp_path, stub_three, caplog):
+    """An entry with an SDF shows its mesh coloured by the colour network; an unreadable SDF leaves it uncoloured."""
+    make_scene(tmp_path / "scene")
+    sdf = tiny_sdf(tmp_path / "fine")  # colour at p: sigmoid(4 p)
+    entries = [ReportEntry("broken", tmp_path / "none.json", mesh=sdf.with_name("mesh.ply"), sdf=tmp_path / "x.h5"),
+               ReportEntry("fine", tmp_path / "none.json", mesh=sdf.with_name("mesh.ply"), sdf=sdf)]  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger="stages"):
+        run_report(tmp_path / "scene", entries, tmp_path / "report")
+    fine, _, broken = viewer_data(tmp_path / "report")["meshes"]
+    assert fine["label"] == "fine" and fine["n_faces"] == 5120  # under the viewer's face budget: not decimated
+    expected = 255 / (1 + np.exp(-4 * decoded(fine, "positions", np.float32)))
+    np.testing.assert_allclose(decoded(fine, "colors", np.uint8), expected, atol=2)
+    assert broken["colors"] is None and any("viewer mesh not coloured" in r.message for r in caplog.records)
 
 
 def test_report_tolerates_missing_inputs(tmp_path, monkeypatch, caplog):
