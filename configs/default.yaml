@@ -204,6 +204,10 @@ expand_poses:           # ExpandPoses: new camera poses from the training camera
 novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stages/gaussians/config.py)
   alpha_threshold: 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
   write_masks: true     # also write masks/ (FineSDF can then use the rendered views with a mask loss)
+  # per-pixel confidence (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the terms on
+  confidence_alpha: false  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
+  confidence_depth: 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units)
+  confidence_angle_deg: 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle to the nearest training camera's ray
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
 tsdf:                   # GaussianMesh: TSDF fusion of 3DGS depth, the 3DGS-only baseline mesh (stages/tsdf.py)
   voxel_length: 0.002   # TSDF voxel edge, relative to the scene bbox diagonal (2DGS DTU: 0.004 at diag ~2)

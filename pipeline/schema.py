@@ -40,6 +40,8 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.bbox_padding": (0, None),
     "*.mask_dilation": (0, None),
     "*.alpha_threshold": (0, 1),
+    "novel_views.confidence_depth": (0, None),  # 0 = off
+    "novel_views.confidence_angle_deg": (0, 180),  # 0 = off
     "scene.downscale": (1, None),
     "scene.n_train": (2, None),  # SurfaceSplat needs at least two training views
     "scene.n_test": (0, None),

@@ -222,7 +222,10 @@ class RenderNovelViews(CycleStage):
     gpu = True
 
     def upstream(self) -> dict[str, StageTask]:
-        return {**super().upstream(), "gaussians": self.clone(TrainGaussians), "poses": self.clone(ExpandPoses)}
+        up = {**super().upstream(), "gaussians": self.clone(TrainGaussians), "poses": self.clone(ExpandPoses)}
+        if float((self.cfg.get("novel_views") or {}).get("confidence_depth", 0.0)) > 0:
+            up["mesh"] = self.mesh_task()  # the renders' depth is compared with the mesh the cycle started from
+        return up
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.gaussians.novel import run_render_novel_views
@@ -235,6 +238,7 @@ class RenderNovelViews(CycleStage):
             out_dir,
             progress,
             device=self.device,
+            mesh=self.inp("mesh") / "mesh.ply" if "mesh" in self.upstream() else None,
         )
 
 

@@ -86,4 +86,9 @@ class NovelViewsConfig:
 
     alpha_threshold: float = 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
     write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
+    # Per-pixel confidence of the renders (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the
+    # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders).
+    confidence_alpha: bool = False  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
+    confidence_depth: float = 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units); object in only one of them = 0
+    confidence_angle_deg: float = 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle at the rendered point between the ray and the nearest training camera's
     backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat

@@ -13,10 +13,12 @@ import torch
 
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress, track, write_image
+from stages.gaussians.confidence import confidence_map, enabled
 from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.model import GaussianModel
 from stages.gaussians.ply import read_ply
 from stages.gaussians.rasterize import RenderOutput, rasterize
+from stages.gaussians.sample import load_mesh, raycasting_scene
 from stages.poses import read_cameras, write_cameras
 from stages.scene.model import Scene, View
 
@@ -28,6 +30,7 @@ class NovelViewsResult:
     n_views: int  # rendered views
     mean_alpha: float  # mean rendered opacity over all pixels
     mean_mask_fraction: float  # mean fraction of pixels with alpha above the threshold
+    mean_confidence: Optional[float]  # mean per-pixel confidence (None when no confidence term is on)
     wall_time_s: float  # seconds spent rendering
 
 
@@ -146,11 +149,14 @@ def run_render_novel_views(
     out_dir: Path,
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
+    mesh: Optional[Path] = None,
 ) -> NovelViewsResult:
     """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
 
     Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, if enabled),
-    ``cameras.json`` and ``scene.json`` (bbox, to_world and background copied from the source scene).
+    ``confidence/<name>.png`` (when a ``cfg.confidence_*`` term is on; ``cfg.confidence_depth`` compares with
+    ``mesh``, the mesh the cycle started from), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
+    copied from the source scene).
     """
     t0 = time.time()
     out_dir = Path(out_dir)
@@ -160,8 +166,12 @@ def run_render_novel_views(
         raise InputError(cameras, "no cameras to render")
     device = device or torch.device("cpu")
     backend = resolve_backend(cfg.backend, device)
+    if cfg.confidence_depth > 0 and mesh is None:
+        raise InputError(cameras, "novel_views.confidence_depth > 0 needs the cycle's mesh")
+    rc = raycasting_scene(load_mesh(mesh)) if cfg.confidence_depth > 0 else None
+    centre = source.bbox.mean(0)
     renders = render_gaussians(gaussians, views, source.background_rgb, device=device, backend=backend)
-    out_views, alphas, fractions = [], [], []
+    out_views, alphas, fractions, confidences = [], [], [], []
     for r in track(renders, total=len(views), desc="render novel views", progress=progress):
         name = r.view.name
         write_rgb(out_dir / "images" / f"{name}.png", r.rgb)
@@ -171,9 +181,16 @@ def run_render_novel_views(
         if cfg.write_masks:
             mask_path = out_dir / "masks" / f"{name}.png"
             write_gray(mask_path, mask.astype(np.float32))
+        conf_path = None
+        if enabled(cfg):
+            conf = confidence_map(r.view, r.alpha, r.depth, cfg, source.train_views, centre, rc)
+            conf_path = out_dir / "confidence" / f"{name}.png"
+            write_gray(conf_path, conf)
+            confidences.append(float(conf.mean()))
         alphas.append(float(r.alpha.mean()))
         fractions.append(float(mask.mean()))
-        out_views.append(replace(r.view, image=out_dir / "images" / f"{name}.png", mask=mask_path, split="extra"))
+        out_views.append(replace(r.view, image=out_dir / "images" / f"{name}.png", mask=mask_path,
+                                 confidence=conf_path, split="extra"))  # fmt: skip
     write_cameras(out_dir / "cameras.json", out_views)
     Scene(
         name=source.name,
@@ -185,10 +202,12 @@ def run_render_novel_views(
         source=str(Path(gaussians)),
         format="novel_views",
     ).save(out_dir)
-    logger.info("rendered %d novel views, mean alpha %.3f", len(out_views), np.mean(alphas))
+    logger.info("rendered %d novel views, mean alpha %.3f%s", len(out_views), np.mean(alphas),
+                f", mean confidence {np.mean(confidences):.3f}" if confidences else "")
     return NovelViewsResult(
         n_views=len(out_views),
         mean_alpha=float(np.mean(alphas)),
         mean_mask_fraction=float(np.mean(fractions)),
+        mean_confidence=float(np.mean(confidences)) if confidences else None,
         wall_time_s=round(time.time() - t0, 2),
     )

@@ -11,6 +11,7 @@ synthetic scenes) into this canonical layout, validated once, so no other stage 
     depths/<name>.<ext> optional depth map copied as the source stores it (nerfstudio depth_file_path): its own
                         resolution and units, not downscaled; recorded for later use, no stage reads it yet
     gt_mesh.ply         optional ground-truth mesh, in normalised coordinates
+    confidence/<name>.png  optional 8-bit per-pixel loss weight (255 = 1), written by RenderNovelViews for its renders
 
 Conventions: camera-to-world ``c2w`` in the OpenCV convention (x right, y down, z forward), pinhole ``K`` in pixels
 with the pixel centre of pixel (u, v) at (u + 0.5, v + 0.5). All geometry lives in *normalised* coordinates (object
@@ -45,6 +46,7 @@ class View:
     normal: Optional[Path] = None  # absolute path of the normal prior .npy, if any
     split: Split = "train"  # train / test / extra (augmented views rendered by 3DGS)
     depth: Optional[Path] = None  # absolute path of the source's depth map as stored (not read by any stage yet)
+    confidence: Optional[Path] = None  # absolute path of a per-pixel loss weight PNG (255 = 1; rendered views), if any
 
     @property
     def w2c(self) -> np.ndarray:
@@ -84,6 +86,15 @@ class View:
         if m is None:
             raise InputError(self.mask, "unreadable or corrupt mask")
         return m.astype(np.float32) / 255.0
+
+    def load_confidence(self) -> Optional[np.ndarray]:
+        """[H, W] float32 per-pixel loss weight in [0, 1], or None when the view has none (weight 1)."""
+        if self.confidence is None:
+            return None
+        c = cv2.imread(str(self.confidence), cv2.IMREAD_GRAYSCALE)
+        if c is None:
+            raise InputError(self.confidence, "unreadable or corrupt confidence map")
+        return c.astype(np.float32) / 255.0
 
     def load_normal(self) -> Optional[np.ndarray]:
         """[H, W, 3] float32 unit normals in the camera frame, or None."""
@@ -167,6 +178,7 @@ class Scene:
                     "mask": rel(v.mask),
                     "normal": rel(v.normal),
                     "depth": rel(v.depth),
+                    "confidence": rel(v.confidence),
                 }
                 for v in self.views
             ],
@@ -199,6 +211,7 @@ class Scene:
                 normal=ab(v.get("normal")),
                 split=v.get("split", "train"),
                 depth=ab(v.get("depth")),
+                confidence=ab(v.get("confidence")),
             )
             for v in data["views"]
         ]

@@ -31,12 +31,13 @@ def _check_shape(path, arr: np.ndarray, view: View, what: str) -> None:
 
 
 class PixelPool:
-    """All pixels of some views (colours as uint8, masks, normal priors) and their cameras, on ``device``."""
+    """All pixels of some views (colours as uint8, masks, normal priors, per-pixel confidence) and their cameras, on
+    ``device``. A ray's loss weight is its view's weight times its pixel's confidence (1 where a view has none)."""
 
     def __init__(self, views: Sequence[View], weights: Sequence[float], device: torch.device):
         if not views:
             raise ValueError("no views to train on")
-        rgb, mask, normal, nvalid, view_id = [], [], [], [], []
+        rgb, mask, normal, nvalid, view_id, confidence = [], [], [], [], [], []
         for i, v in enumerate(views):
             img = v.load_rgb()
             _check_shape(v.image, img, v, "image")
@@ -57,12 +58,19 @@ class PixelPool:
                 nvalid.append(torch.zeros(v.height * v.width, dtype=torch.bool))
                 normal.append(torch.zeros(v.height * v.width, 3, dtype=torch.half))
             view_id.append(torch.full((v.height * v.width,), i, dtype=torch.int32))
+            c = v.load_confidence()
+            if c is not None:
+                _check_shape(v.confidence, c, v, "confidence map")
+                confidence.append(torch.from_numpy(np.round(c * 255).astype(np.uint8)).view(-1))
+            else:
+                confidence.append(torch.full((v.height * v.width,), 255, dtype=torch.uint8))
         self.device = device
         self.rgb = torch.cat(rgb).to(device)  # [P, 3] uint8
         self.mask = torch.cat(mask).to(device)  # [P] int8
         self.normal = torch.cat(normal).to(device)  # [P, 3] half
         self.normal_valid = torch.cat(nvalid).to(device)  # [P] bool
         self.view_id = torch.cat(view_id).to(device).long()  # [P]
+        self.confidence = torch.cat(confidence).to(device)  # [P] uint8, 255 = weight 1
         sizes = torch.tensor([v.height * v.width for v in views])
         self.start = (torch.cumsum(sizes, 0) - sizes).to(device)  # [n_views] first pixel of each view
         self.width = torch.tensor([v.width for v in views], device=device)
@@ -108,5 +116,5 @@ class PixelPool:
             normal=self.normal[pix].float(),
             normal_valid=self.normal_valid[pix],
             rot=self.c2w[vid, :3, :3],
-            weight=self.view_weight[vid],
+            weight=self.view_weight[vid] * (self.confidence[pix].float() / 255.0),
         )

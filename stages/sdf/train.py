@@ -203,7 +203,7 @@ class Trainer:
             cfg.step_ratio * model.geom.voxel_size, self.background, cfg.weight_threshold, True, cfg.gradient
         )
         out = render_rays(model, batch.origins, batch.dirs, settings, self.occupancy, self.gather, self.generator)
-        wsum = batch.weight.sum()
+        wsum = batch.weight.sum().clamp(min=1e-8)  # (a batch of zero-confidence rays contributes nothing)
         mse = ((out["rgb"].detach() - batch.rgb) ** 2).mean()
         loss_rgb = (photometric(out["rgb"], batch.rgb, cfg.rgb_loss) * batch.weight).sum() / wsum
         loss = loss_rgb
@@ -215,7 +215,7 @@ class Trainer:
         if cfg.mask_weight and has_mask.any():
             acc = out["acc"][has_mask].clamp(1e-4, 1 - 1e-4)
             bce = F.binary_cross_entropy(acc, batch.mask[has_mask], reduction="none")
-            loss_mask = (bce * batch.weight[has_mask]).sum() / batch.weight[has_mask].sum()
+            loss_mask = (bce * batch.weight[has_mask]).sum() / batch.weight[has_mask].sum().clamp(min=1e-8)
             loss = loss + cfg.mask_weight * loss_mask
         loss_normal = out["acc"].new_zeros(())
         if cfg.normal_weight and self.pool.has_normals:

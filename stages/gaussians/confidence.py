@@ -1,0 +1,88 @@
+"""Per-pixel confidence of a 3DGS render used as a training view of the fine SDF.
+
+A rendered view is not a photograph: near-transparent edges, surfaces the Gaussians place off the current mesh and
+directions far from every training camera (where 3DGS extrapolates) are less trustworthy. Each term is a weight in
+[0, 1]; the confidence is their product (``NovelViewsConfig.confidence_*``), FineSDF's per-ray loss weight.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import open3d as o3d
+
+from stages.gaussians.config import NovelViewsConfig
+from stages.scene.model import View
+
+
+def enabled(cfg: NovelViewsConfig) -> bool:
+    """Whether any confidence term is switched on."""
+    return cfg.confidence_alpha or cfg.confidence_depth > 0 or cfg.confidence_angle_deg > 0
+
+
+def alpha_certainty(alpha: np.ndarray) -> np.ndarray:
+    """|2 alpha - 1| [H, W]: 1 where the render is surely object or surely background, 0 at alpha = 1/2."""
+    return np.abs(2.0 * np.clip(alpha, 0.0, 1.0) - 1.0)
+
+
+def view_z(view: View) -> np.ndarray:
+    """[H, W] cosine between each pixel's unit ray and the camera's optical axis (z-depth = distance * this)."""
+    _, dirs = view.rays()
+    return dirs @ view.c2w[:3, 2]
+
+
+def mesh_depth(rc: o3d.t.geometry.RaycastingScene, view: View) -> np.ndarray:
+    """[H, W] z-depth of the mesh in ``view`` (inf where the ray misses it)."""
+    origins, dirs = view.rays()
+    hits = rc.cast_rays(o3d.core.Tensor(np.concatenate([origins, dirs], -1).reshape(-1, 6)))
+    t = hits["t_hit"].numpy().reshape(view.height, view.width)
+    return t * view_z(view)
+
+
+def depth_agreement(depth: np.ndarray, present: np.ndarray, mesh_z: np.ndarray, tolerance: float) -> np.ndarray:
+    """exp(-(dz / tolerance)^2 / 2) [H, W] where both the render (``present``) and the mesh see a surface; 1 where
+    neither does (background in both); 0 where only one of them does."""
+    hit = np.isfinite(mesh_z)
+    dz = np.where(present & hit, depth - np.where(hit, mesh_z, 0.0), 0.0)
+    both = np.exp(-0.5 * (dz / tolerance) ** 2)
+    return np.where(present & hit, both, np.where(present | hit, 0.0, 1.0))
+
+
+def nearest_view_angle(view: View, depth: np.ndarray, present: np.ndarray, train: Sequence[View],
+                       centre: np.ndarray) -> np.ndarray:
+    """[H, W] angle (degrees) at the rendered point between this pixel's ray and the ray from the nearest training
+    camera; pixels without a rendered surface use the object centre as their point."""
+    origins, dirs = view.rays()  # [H, W, 3]
+    point = np.where(present[..., None], origins + dirs * (depth / np.maximum(view_z(view), 1e-6))[..., None], centre)
+    to_this = origins - point
+    to_this /= np.maximum(np.linalg.norm(to_this, axis=-1, keepdims=True), 1e-9)
+    best = np.full(depth.shape, -1.0)
+    for t in train:
+        to_train = t.center - point
+        to_train /= np.maximum(np.linalg.norm(to_train, axis=-1, keepdims=True), 1e-9)
+        best = np.maximum(best, (to_this * to_train).sum(-1))
+    return np.degrees(np.arccos(np.clip(best, -1.0, 1.0)))
+
+
+def confidence_map(
+    view: View,
+    alpha: np.ndarray,  # [H, W] rendered opacity
+    depth: np.ndarray,  # [H, W] rendered z-depth (0 where alpha ~ 0)
+    cfg: NovelViewsConfig,
+    train: Sequence[View],
+    centre: np.ndarray,  # [3] object centre (normalised coordinates)
+    rc: Optional[o3d.t.geometry.RaycastingScene] = None,  # the cycle's mesh, needed when cfg.confidence_depth > 0
+) -> np.ndarray:
+    """[H, W] float32 confidence in [0, 1]: the product of the enabled terms (see the module docstring)."""
+    present = alpha > cfg.alpha_threshold
+    conf = np.ones(alpha.shape, np.float64)
+    if cfg.confidence_alpha:
+        conf *= alpha_certainty(alpha)
+    if cfg.confidence_depth > 0:
+        if rc is None:
+            raise ValueError("confidence_depth needs the cycle's mesh")
+        conf *= depth_agreement(depth, present, mesh_depth(rc, view), cfg.confidence_depth)
+    if cfg.confidence_angle_deg > 0:
+        theta = nearest_view_angle(view, depth, present, train, centre)
+        conf *= np.exp(-0.5 * (theta / cfg.confidence_angle_deg) ** 2)
+    return conf.astype(np.float32)

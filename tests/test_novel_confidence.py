@@ -1,0 +1,109 @@
+"""Per-pixel confidence of the 3DGS renders: each term on known geometry, the files RenderNovelViews writes, and the
+weights reaching the fine SDF's per-ray loss."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from stages.common import InputError
+from stages.gaussians.confidence import alpha_certainty, depth_agreement, mesh_depth, nearest_view_angle
+from stages.gaussians.config import NovelViewsConfig
+from stages.gaussians.novel import run_render_novel_views
+from stages.gaussians.ply import write_ply
+from stages.gaussians.sample import raycasting_scene
+from stages.poses import ExpandPosesConfig, run_expand_poses
+from stages.scene.demo import look_at
+from stages.scene.model import Scene, View
+from stages.sdf.rays import PixelPool
+from tests.test_gaussians_train import make_scene
+
+
+def camera(eye, res: int = 24) -> View:
+    K = np.array([[res * 1.2, 0, res / 2], [0, res * 1.2, res / 2], [0, 0, 1.0]])
+    return View("v", K, look_at(np.asarray(eye, float), np.zeros(3), np.array([0.0, 1.0, 0.0])), res, res, image=None)  # type: ignore[arg-type]
+
+
+def test_alpha_certainty_and_depth_agreement():
+    assert np.allclose(alpha_certainty(np.array([0.0, 0.25, 0.5, 1.0, 1.2])), [1.0, 0.5, 0.0, 1.0, 1.0])
+    depth = np.array([2.0, 2.0, 2.0, 0.0, 0.0])
+    present = np.array([True, True, True, False, False])
+    mesh_z = np.array([2.0, 2.1, np.inf, 2.0, np.inf])
+    agree = depth_agreement(depth, present, mesh_z, tolerance=0.1)
+    assert np.allclose(agree, [1.0, np.exp(-0.5), 0.0, 0.0, 1.0])  # equal, one tolerance off, only one sees it, neither
+
+
+def test_mesh_depth_is_the_z_depth_of_a_sphere():
+    view = camera([0.0, 0.0, 3.0])
+    z = mesh_depth(raycasting_scene(trimesh.creation.icosphere(subdivisions=4, radius=0.5)), view)
+    assert z[12, 12] == pytest.approx(2.5, abs=1e-2) and np.isinf(z[0, 0])  # centre pixel hits the pole; corner misses
+    hit = np.isfinite(z)
+    assert 0.1 < hit.mean() < 0.9 and (z[hit] >= 2.5 - 1e-2).all()
+
+
+def test_nearest_view_angle():
+    view = camera([0.0, 0.0, 3.0])
+    present = np.ones((24, 24), bool)
+    depth = np.full((24, 24), 3.0) * (view.rays()[1] @ view.c2w[:3, 2])  # every ray ends on the plane through 0
+    same = nearest_view_angle(view, depth, present, [camera([0.0, 0.0, 3.0])], np.zeros(3))
+    assert same.max() < 1e-3  # seen from the same camera
+    far = camera([3.0 * np.sin(np.radians(30)), 0.0, 3.0 * np.cos(np.radians(30))])
+    centre_only = nearest_view_angle(view, depth, np.zeros_like(present), [far], np.zeros(3))
+    assert np.allclose(centre_only, 30.0, atol=1e-3)  # no rendered surface: the angle at the object centre
+    both = nearest_view_angle(view, depth, np.zeros_like(present), [far, camera([0.0, 0.1, 3.0])], np.zeros(3))
+    assert both.max() < 2.0  # the nearest of the training cameras counts
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    root = tmp_path_factory.mktemp("conf")
+    gt = make_scene(root / "scene", n_train=4, n_test=0)
+    ply = write_ply(root / "gaussians.ply", gt)
+    (root / "poses").mkdir()
+    run_expand_poses(root / "scene", ExpandPosesConfig(n_views=3), root / "poses")
+    return root, ply
+
+
+def test_render_novel_views_writes_the_confidence(rendered, tmp_path):
+    root, ply = rendered
+    mesh = tmp_path / "mesh.ply"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.45).export(mesh)
+    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True, confidence_depth=0.1, confidence_angle_deg=20)
+    out = tmp_path / "novel"
+    out.mkdir()
+    res = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out, mesh=mesh)
+    views = Scene.load(out).views
+    assert all(v.confidence == out / "confidence" / f"{v.name}.png" for v in views)
+    maps = [v.load_confidence() for v in views]
+    assert all(m.shape == (v.height, v.width) and 0 <= m.min() and m.max() <= 1 for m, v in zip(maps, views))
+    assert 0 < res.mean_confidence < 1 and abs(np.mean([m.mean() for m in maps]) - res.mean_confidence) < 0.01
+    alpha_only = tmp_path / "alpha_only"
+    alpha_only.mkdir()
+    a = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
+                               NovelViewsConfig(backend="reference", confidence_alpha=True), alpha_only)  # fmt: skip
+    assert a.mean_confidence > res.mean_confidence  # each further term can only lower it
+    with pytest.raises(InputError, match="confidence_depth > 0 needs the cycle's mesh"):
+        run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, tmp_path / "x")
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    none = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
+                                  NovelViewsConfig(backend="reference"), plain)  # fmt: skip
+    assert none.mean_confidence is None and not (plain / "confidence").exists()
+    assert all(v.confidence is None for v in Scene.load(plain).views)
+
+
+def test_confidence_weights_reach_the_ray_weights(rendered, tmp_path):
+    """The fine SDF's per-ray loss weight is the view's weight times the pixel's confidence."""
+    root, ply = rendered
+    out = tmp_path / "novel"
+    out.mkdir()
+    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True)
+    run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out)
+    train, extra = Scene.load(root / "scene").train_views, Scene.load(out).views
+    pool = PixelPool(train + extra, [1.0] * len(train) + [0.5] * len(extra), torch.device("cpu"))
+    pix = torch.arange(len(pool))
+    weight = pool.take(pix).weight
+    n_train = sum(v.width * v.height for v in train)
+    assert torch.all(weight[:n_train] == 1.0)
+    expect = np.concatenate([np.round(v.load_confidence() * 255).ravel() / 255 for v in extra]) * 0.5
+    assert np.allclose(weight[n_train:].numpy(), expect, atol=1e-6)
+    assert weight[n_train:].min() < 0.1 and weight[n_train:].max() == pytest.approx(0.5)  # edges weigh less
