@@ -72,7 +72,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.005          # Adam learning rate of the SDF grid (normalised length units)
-  sdf_second_moment: per_entry  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both)
+  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -123,7 +123,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.002          # Adam learning rate of the SDF grid
-  sdf_second_moment: per_entry  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both)
+  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration

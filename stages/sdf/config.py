@@ -23,7 +23,7 @@ class SDFTrainConfig:
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
     feature_channels: int = 12  # channels of the colour feature grid
     lr_sdf: float = 5e-3  # Adam learning rate of the SDF grid (normalised length units)
-    sdf_second_moment: SecondMoment = "per_entry"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both)
+    sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both; bench/quality.py: smoother walls)
     lr_feature: float = 0.1  # Adam learning rate of the feature grid
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
