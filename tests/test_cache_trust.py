@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import luigi
 import numpy as np
 import pytest
 
@@ -20,18 +19,10 @@ from pipeline.tasks import ExpandPoses
 from stages.common import InputError
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.loaders import load_source
+from tests.test_pipeline_cache import build, runs
 from tests.toy_tasks import ToyEval, ToyMesh, ToyPoints, ToyResult
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def build(task: luigi.Task) -> bool:
-    return luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
-
-
-def runs(workdir: Path) -> list[str]:
-    log = workdir / "runs.log"
-    return log.read_text().split() if log.exists() else []
 
 
 def fresh(task: StageTask) -> StageTask:

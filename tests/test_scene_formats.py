@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.common import InputError
 from stages.scene.config import DemoSceneConfig, SceneConfig
+from stages.scene.demo import look_at
 from stages.scene.model import Scene
 from stages.scene.normalize import c2w_to_world, transform_points
 from stages.scene.prepare import run_prepare_scene
@@ -269,18 +270,6 @@ def test_ingp_scale_offset_bounds(scene_a: Scene, tmp_path: Path) -> None:
     assert np.isclose(b.scale, 0.5 * np.sqrt(3) * 10 * 1.1)
 
 
-def look_at_cv(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """[4, 4] OpenCV camera-to-world (x right, y down, z forward) at ``eye`` looking at ``target``."""
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    c2w[:3, 3] = eye
-    return c2w
-
-
 def world_cameras(scene: Scene) -> list[np.ndarray]:
     return [c2w_to_world(v.c2w, scene.to_world) for v in scene.views]
 
@@ -299,7 +288,7 @@ def test_llff_conventions_independent_of_writers(tmp_path: Path) -> None:
     (src / "masks").mkdir()
     H, W, f = 120, 160, 200.0
     eyes = [np.array([3.0, 0.0, 1.0]), np.array([0.0, 3.0, 1.5]), np.array([-2.0, -2.0, 0.5])]
-    poses = [look_at_cv(e, np.array([0.0, 0.0, 0.3])) for e in eyes]
+    poses = [look_at(e, np.array([0.0, 0.0, 0.3])) for e in eyes]
     rows = []
     for i, c2w in enumerate(poses):
         down, right, back = c2w[:3, 1], c2w[:3, 0], -c2w[:3, 2]
@@ -335,7 +324,7 @@ def test_mobilebrick_layout_independent_of_writers(tmp_path: Path) -> None:
     K = np.array([[45.0, 0, 19.5], [0, 46.0, 14.5], [0, 0, 1]])
     box = trimesh.creation.box(extents=(0.1, 0.08, 0.05))  # a 10 cm brick at the origin
     box.export(src / "mesh" / "gt_mesh.ply")
-    poses = [look_at_cv(np.array([0.4 * np.cos(a), 0.4 * np.sin(a), 0.2]), np.zeros(3)) for a in (0.0, 0.7, 1.4)]
+    poses = [look_at(np.array([0.4 * np.cos(a), 0.4 * np.sin(a), 0.2]), np.zeros(3)) for a in (0.0, 0.7, 1.4)]
     for i, c2w in enumerate(poses):
         name = f"{i:06d}"
         cv2.imwrite(str(src / "image" / f"{name}.jpg"), np.full((30, 40, 3), 128, np.uint8))
