@@ -32,6 +32,14 @@ from stages.common import InputError
 Split = Literal["train", "test", "extra"]
 
 
+def read_unit_gray(path: Path, what: str) -> np.ndarray:
+    """[H, W] float32 in [0, 1] of an 8-bit grey image; InputError naming ``what`` when it cannot be read."""
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError(path, f"unreadable or corrupt {what}")
+    return m.astype(np.float32) / 255.0
+
+
 @dataclass
 class View:
     """One calibrated image of a prepared scene."""
@@ -80,21 +88,11 @@ class View:
 
     def load_coverage(self) -> Optional[np.ndarray]:
         """[H, W] float32 object coverage in [0, 1] (the anti-aliased mask), or None when the view has none."""
-        if self.mask is None:
-            return None
-        m = cv2.imread(str(self.mask), cv2.IMREAD_GRAYSCALE)
-        if m is None:
-            raise InputError(self.mask, "unreadable or corrupt mask")
-        return m.astype(np.float32) / 255.0
+        return None if self.mask is None else read_unit_gray(self.mask, "mask")
 
     def load_confidence(self) -> Optional[np.ndarray]:
         """[H, W] float32 per-pixel loss weight in [0, 1], or None when the view has none (weight 1)."""
-        if self.confidence is None:
-            return None
-        c = cv2.imread(str(self.confidence), cv2.IMREAD_GRAYSCALE)
-        if c is None:
-            raise InputError(self.confidence, "unreadable or corrupt confidence map")
-        return c.astype(np.float32) / 255.0
+        return None if self.confidence is None else read_unit_gray(self.confidence, "confidence map")
 
     def load_normal(self) -> Optional[np.ndarray]:
         """[H, W, 3] float32 unit normals in the camera frame, or None."""
