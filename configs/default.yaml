@@ -195,11 +195,13 @@ gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gau
   log_every: 0          # append a row to log.csv every this many steps (0 = auto: ~100 rows per run)
   seed: 0               # random seed
 expand_poses:           # ExpandPoses: new camera poses from the training cameras (stages/poses.py)
-  mode: spline          # spline = between the training cameras, perturb = jittered around them
+  mode: spline          # spline = between the training cameras, perturb = jittered around them, parallax = spline at other elevations
   n_views: 10           # number of new poses (paper: 10 novel renders per cycle)
   spline_orientation: interpolate  # interpolate = rotation spline, look_at = aim at centre
   closed_max_gap_deg: 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this
   perturb_sigma: 0.1    # std of the position noise, relative to the camera's distance from the centre
+  parallax_deg: 20.0    # parallax: elevation change of the spline poses about the centre (alternately up, down)
+  max_elevation_deg: 80.0  # parallax: no new camera beyond this elevation above / below the horizon
   seed: 0               # random seed of the perturbation
 novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stages/gaussians/config.py)
   alpha_threshold: 0.5  # pixels with rendered alpha above this are object in masks/<name>.png

@@ -64,6 +64,8 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "sample_points.points_per_view": (1, None),
     "sample_points.n_random": (0, None),
     "expand_poses.n_views": (1, None),
+    "expand_poses.parallax_deg": (0, 90),
+    "expand_poses.max_elevation_deg": (0, 90),
     "evaluate.n_samples": (1, None),
     "tsdf.n_interpolated": (0, None),
     "cycle.cycles": (1, None),

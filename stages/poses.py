@@ -4,6 +4,9 @@
 up axis), a cubic spline runs through their positions (periodic when they form a closed ring) and a rotation spline
 through their orientations, and the new poses are sampled *between* the originals. ``perturb``: training positions
 jittered with noise relative to their distance from the centre, re-aimed at the centre with the average up vector.
+``parallax``: the spline's poses swung about the object centre to other elevations, alternately up and down by
+``parallax_deg`` (kept within ``max_elevation_deg`` of the horizon), so the renders see the object from directions no
+training view and no spline view has: new parallax, at a bounded distance from what the 3DGS was trained on.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.scene.model import Scene, View
 
-ExpandMode = Literal["spline", "perturb"]
+ExpandMode = Literal["spline", "perturb", "parallax"]
 SplineOrientation = Literal["interpolate", "look_at"]
 
 
@@ -28,11 +31,13 @@ SplineOrientation = Literal["interpolate", "look_at"]
 class ExpandPosesConfig:
     """ExpandPoses: how many new poses and how they are made."""
 
-    mode: ExpandMode = "spline"  # spline = between the training cameras, perturb = jittered around them
+    mode: ExpandMode = "spline"  # spline = between the training cameras, perturb = jittered around them, parallax = spline at other elevations
     n_views: int = 10  # number of new poses (paper: 10 novel renders per cycle)
     spline_orientation: SplineOrientation = "interpolate"  # interpolate = rotation spline, look_at = aim at centre
     closed_max_gap_deg: float = 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this
     perturb_sigma: float = 0.1  # std of the position noise, relative to the camera's distance from the centre
+    parallax_deg: float = 20.0  # parallax: elevation change of the spline poses about the centre (alternately up, down)
+    max_elevation_deg: float = 80.0  # parallax: no new camera beyond this elevation above / below the horizon
     seed: int = 0  # random seed of the perturbation
 
 
@@ -185,6 +190,36 @@ class PoseSpline:
         return np.concatenate(ts) if ts else np.zeros(0)
 
 
+def elevation(position: np.ndarray, center: np.ndarray, up: np.ndarray) -> float:
+    """Elevation (degrees) of ``position`` above the plane through ``center`` normal to ``up``."""
+    rel = position - center
+    return float(np.degrees(np.arcsin(np.clip(rel @ up / np.linalg.norm(rel), -1.0, 1.0))))
+
+
+def parallax_poses(c2ws: np.ndarray, center: np.ndarray, up: np.ndarray, delta_deg: float,
+                   max_deg: float) -> np.ndarray:
+    """[M, 4, 4] ``c2ws`` rigidly swung about ``center`` to another elevation: +delta for even, -delta for odd
+    indices (the other sign when that would pass ``max_deg``), about the horizontal axis through the centre."""
+    out = []
+    for i, c2w in enumerate(c2ws):
+        rel = c2w[:3, 3] - center
+        axis = np.cross(rel, up)  # horizontal, perpendicular to the camera's direction: rotating about it lifts it
+        if np.linalg.norm(axis) < 1e-8:  # a camera straight above / below the centre: leave it where it is
+            out.append(c2w.copy())
+            continue
+        el = elevation(c2w[:3, 3], center, up)
+        delta = delta_deg if i % 2 == 0 else -delta_deg
+        if abs(el + delta) > max_deg:
+            delta = -delta
+        delta = float(np.clip(el + delta, -max_deg, max_deg) - el)
+        R = Rotation.from_rotvec(np.radians(delta) * axis / np.linalg.norm(axis)).as_matrix()
+        moved = np.eye(4)
+        moved[:3, :3] = R @ c2w[:3, :3]
+        moved[:3, 3] = center + R @ rel
+        out.append(moved)
+    return np.stack(out) if out else np.zeros((0, 4, 4))
+
+
 def perturbed_poses(
     c2ws: np.ndarray, center: np.ndarray, up: np.ndarray, n: int, sigma: float, rng: np.random.Generator
 ) -> np.ndarray:
@@ -216,16 +251,18 @@ def run_expand_poses(
     up = average_up(c2ws)
     positions = c2ws[:, :3, 3]
     mode, closed = cfg.mode, False
-    if mode == "spline" and len(train) < 2:
+    if mode in ("spline", "parallax") and len(train) < 2:
         logger.warning("ExpandPoses: a single distinct training pose, falling back to perturbation")
         mode = "perturb"
-    if mode == "spline":
+    if mode in ("spline", "parallax"):
         order, closed = ring_order(positions, center, up, cfg.closed_max_gap_deg)
         length_scale = float(np.linalg.norm(positions - center, axis=1).mean())
         spline = PoseSpline(c2ws[order], closed, length_scale)
         new = spline(spline.between_knots(cfg.n_views))
         if cfg.spline_orientation == "look_at":
             new = np.stack([look_at(p[:3, 3], center, up) for p in new]) if len(new) else new
+        if mode == "parallax":
+            new = parallax_poses(new, center, up, cfg.parallax_deg, cfg.max_elevation_deg)
     else:
         new = perturbed_poses(c2ws, center, up, cfg.n_views, cfg.perturb_sigma, np.random.default_rng(cfg.seed))
     progress(0.5, f"expand poses: {len(new)} {mode} poses")

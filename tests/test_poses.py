@@ -113,3 +113,28 @@ def test_single_view_falls_back_to_perturbation(tmp_path):
     assert len(unique_poses(np.stack([v.c2w for v in scene.views]))) == 1
     res, cams = expand(tmp_path, scene, n_views=3)
     assert res.mode == "perturb" and res.n_source_views == 1 and len(cams) == 3
+
+
+def test_parallax_swings_the_spline_poses_to_other_elevations(tmp_path):
+    """Same distance to the centre, same azimuths as the spline's, elevations alternately raised and lowered by
+    parallax_deg, still aimed as before (the rigid swing keeps the centre where it was in the image)."""
+    scene = ring_scene(tmp_path / "s", [0, 60, 120, 180, 240, 300])
+    for d in "abc":
+        (tmp_path / d).mkdir()
+    _, spline = expand(tmp_path / "a", scene, n_views=6)
+    res, parallax = expand(tmp_path / "b", scene, n_views=6, mode="parallax", parallax_deg=20.0)
+    assert res.mode == "parallax" and len(parallax) == 6
+
+    def elevation(v: View) -> float:
+        return float(np.degrees(np.arcsin(v.center[2] / np.linalg.norm(v.center))))
+
+    for i, (s, p) in enumerate(zip(spline, parallax)):
+        assert np.linalg.norm(p.center) == pytest.approx(np.linalg.norm(s.center))
+        assert np.arctan2(p.center[1], p.center[0]) == pytest.approx(np.arctan2(s.center[1], s.center[0]))
+        assert elevation(p) - elevation(s) == pytest.approx(20.0 if i % 2 == 0 else -20.0, abs=1e-6)
+        R = p.c2w[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+        ray_s, ray_p = (v.w2c[:3, :3] @ -v.center for v in (s, p))  # the centre in camera coordinates
+        assert np.allclose(ray_s, ray_p)  # the centre stays where the spline view had it (K: the nearest camera's)
+    _, capped = expand(tmp_path / "c", scene, n_views=6, mode="parallax", parallax_deg=60.0, max_elevation_deg=45.0)
+    assert all(abs(elevation(v)) <= 45.0 + 1e-6 for v in capped)
