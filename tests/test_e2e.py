@@ -128,29 +128,57 @@ def test_bad_scene_fails_with_file_named(tmp_path: Path) -> None:
     assert not list((tmp_path / "w").glob("scene/PrepareScene/*"))
 
 
-def test_killed_cycle_resumes_without_redoing_finished_stages(tmp_path: Path) -> None:
-    """SIGKILL the tiny cycle inside a stage; the rerun keeps every finished stage and completes the rest."""
+# files whose bytes record wall times or the machine (timings, SQLite pages): compared by presence only
+TIMED = {"manifest.json", "log.csv", "checkpoint.pt", "database.db"}
+
+
+def stage_files(workdir: Path) -> dict[str, bytes]:
+    """Every file of every complete stage folder (relative path -> bytes, the workdir path masked)."""
+    out = {}
+    for folder in workdir.glob("demo/*/*"):
+        if not (folder / "manifest.json").exists():
+            continue
+        for p in sorted(folder.rglob("*")):
+            if p.is_file():
+                data = b"" if p.name in TIMED else p.read_bytes().replace(str(workdir).encode(), b"<workdir>")
+                out[str(p.relative_to(workdir))] = data
+    return out
+
+
+def test_cycle_killed_at_five_points_resumes_to_identical_artifacts(one_cycle: Path, tmp_path: Path) -> None:
+    """SIGKILL the tiny cycle inside 5 successive stages (each relaunch is killed when a stage not killed yet has
+    a partial folder); every rerun keeps the finished stages, and the final artifacts are byte for byte those of
+    the uninterrupted run (timing-bearing files excepted)."""
     import os
     import signal
 
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "SurfaceSplatCycle", "--scene", "demo", "--config",
            "configs/tiny.yaml", "--workdir", str(tmp_path)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not list(tmp_path.glob("demo/TrainGaussians/*.partial")):
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    finished = {p: p.stat().st_mtime_ns for p in tmp_path.glob("demo/*/*/manifest.json")}
-    assert finished, "nothing finished before the kill"
-    assert list(tmp_path.glob("demo/TrainGaussians/*.partial"))  # killed mid-stage: only a partial folder
-    assert not list(tmp_path.glob("demo/TrainGaussians/*/manifest.json"))
+    killed: list[str] = []
+    while len(killed) < 5:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        finished = {p: p.stat().st_mtime_ns for p in tmp_path.glob("demo/*/*/manifest.json")}
+        stage = None
+        deadline = time.time() + 300
+        while stage is None and proc.poll() is None and time.time() < deadline:
+            partials = {p.parent.name for p in tmp_path.glob("demo/*/*.partial")} - set(killed)
+            stage = min(partials) if partials else None
+            time.sleep(0.01)
+        if stage is None:  # the run finished before another stage could be caught
+            break
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        killed.append(stage)
+        assert not list(tmp_path.glob(f"demo/{stage}/*/manifest.json")) or stage == "SurfaceSplatCycle"
+        for manifest, mtime in finished.items():  # stages done before this launch were not redone
+            assert manifest.stat().st_mtime_ns == mtime, manifest
+    assert len(killed) >= 5, killed
     cli(tmp_path, "run", "SurfaceSplatCycle", "--scene", "demo", "--config", "configs/tiny.yaml")
-    assert (tmp_path / "demo" / "result" / "mesh.ply").exists()
     assert not list(tmp_path.glob("demo/*/*.partial"))
-    for manifest, mtime in finished.items():  # stages done before the kill were not redone
-        assert manifest.stat().st_mtime_ns == mtime, manifest
+    expect, got = stage_files(one_cycle), stage_files(tmp_path)  # (one_cycle may hold more: cycle 2, ablation)
+    assert set(got) <= set(expect) and {k.split("/")[1] for k in got} >= set(killed)
+    assert [k for k in got if got[k] != expect[k]] == [], killed
 
 
 def test_ablation_table_has_every_row(one_cycle: Path) -> None:
