@@ -232,6 +232,7 @@ evaluate:               # Evaluate: mesh vs GT mesh (world units of the source) 
   lpips_net: alex       # LPIPS backbone: alex | vgg | squeeze
 neusg:                  # NeuSG joint SDF + Gaussian optimisation (stages/neusg/config.py); the SDF side reads fine_sdf
   eikonal_weight: 0.1   # w_eik: replaces fine_sdf.eikonal_weight in the joint stage (NeuSG: 0.1)
+  rgb_loss: l1          # L_rgb of the joint stage, replaces fine_sdf.rgb_loss (NeuSG, after NeuS: L1)
   pt_weight: 1.0        # w_pt of L_pt = mean |f(p_i)| (Gaussian centres onto the zero level set)
   scale_weight: 100.0   # w_scale of L_scale = mean |min_k s_ik| (flat Gaussians)
   align_weight: 1.0     # w_align of L_align = mean |1 - |n_i . grad f / |grad f||| (thin axis along the normal)

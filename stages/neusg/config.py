@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.gaussians.config import Backend
+from stages.sdf.config import RgbLoss
 
 
 @dataclass
@@ -18,6 +19,7 @@ class NeuSGConfig:
     Gaussian phases (paper: a 30k-step Gaussian phase every 100k of 500k SDF steps)."""
 
     eikonal_weight: float = 0.1  # w_eik: replaces fine_sdf.eikonal_weight in the joint stage (NeuSG: 0.1)
+    rgb_loss: RgbLoss = "l1"  # L_rgb of the joint stage, replaces fine_sdf.rgb_loss (NeuSG, after NeuS: L1)
     pt_weight: float = 1.0  # w_pt of L_pt = mean |f(p_i)| (Gaussian centres onto the zero level set)
     scale_weight: float = 100.0  # w_scale of L_scale = mean |min_k s_ik| (flat Gaussians)
     align_weight: float = 1.0  # w_align of L_align = mean |1 - |n_i . grad f / |grad f||| (thin axis along the normal)

@@ -241,8 +241,8 @@ def run_joint_sdf(
         init_sdf: ``sdf.h5`` to start from (CoarseSDF / previous FineSDF); resampled as FineSDF does.
         gaussians: trained ``gaussians.ply`` (standard 3DGS layout).
         cfg: NeuSG settings (guidance weights and routing, phase schedule, Gaussian learning rates).
-        sdf_cfg: the SDF side's training settings (the ``fine_sdf`` section; ``eikonal_weight`` is replaced by
-            ``cfg.eikonal_weight``).
+        sdf_cfg: the SDF side's training settings (the ``fine_sdf`` section; ``eikonal_weight`` and ``rgb_loss`` are
+            replaced by ``cfg.eikonal_weight`` and ``cfg.rgb_loss``).
         mesh_cfg: marching-cubes settings of the final mesh.
         out_dir: existing folder; receives ``sdf.h5``, ``color.pt``, ``gaussians.ply``, ``log.csv`` (every loss
             term, SDF rows and Gaussian-phase rows), ``mesh_raw.ply``, ``mesh.ply``, ``renders/test/<view>.png``
@@ -257,7 +257,7 @@ def run_joint_sdf(
     """
     device = device or torch.device("cpu")
     out_dir = Path(out_dir)
-    sdf_cfg = continued_config(replace(sdf_cfg, eikonal_weight=cfg.eikonal_weight), read_sdf_h5(init_sdf))
+    sdf_cfg = continued_config(replace(sdf_cfg, eikonal_weight=cfg.eikonal_weight, rgb_loss=cfg.rgb_loss), read_sdf_h5(init_sdf))
     scene = load_train_scene(scene_dir)
     extra = load_extra_views(extra_scene_dirs)
     views = scene.train_views + extra
