@@ -71,8 +71,8 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
-  lr_sdf: 0.005          # Adam learning rate of the SDF grid (normalised length units)
-  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls)
+  lr_sdf: 0.01           # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
+  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -122,8 +122,8 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
-  lr_sdf: 0.002          # Adam learning rate of the SDF grid
-  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls)
+  lr_sdf: 0.004          # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
+  sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration

@@ -8,7 +8,9 @@ scene:
   background: black
 coarse_sdf:             # sparse views (bench/results/dtu_coarse.md): colour cannot explain what geometry must
   init: sphere          # the masks cannot carve the building (it fills every frame): a hull start gave 17.61 dB vs 19.82
-  eikonal_weight: 0.0   # the settings the DTU bench was tuned and measured with
+  eikonal_weight: 0.0   # the settings the DTU bench was tuned and measured with ...
+  sdf_second_moment: per_entry  # ... per-entry Adam ...
+  lr_sdf: 0.005         # ... at its learning rate
   view_dependent: false # one colour per point: 5 views cannot tell view-dependent colour from wrong depth
   smooth_render: true   # Voxurf's smoothed SDF: the photo texture cannot carve voxel-sized grooves
   tv_sdf_weight: 3.0    # 30x the default TV, flat where nothing is matched (96^3: 20.06 dB held out vs 19.48 at 1.0)

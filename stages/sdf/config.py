@@ -22,8 +22,8 @@ class SDFTrainConfig:
     step_ratio: float = 0.5  # ray-marching step in voxels
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
     feature_channels: int = 12  # channels of the colour feature grid
-    lr_sdf: float = 5e-3  # Adam learning rate of the SDF grid (normalised length units)
-    sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both; bench/quality.py: smoother walls)
+    lr_sdf: float = 1e-2  # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
+    sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
     lr_feature: float = 0.1  # Adam learning rate of the feature grid
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
@@ -81,7 +81,7 @@ class FineSDFConfig(SDFTrainConfig):
     upsample_at: tuple[int, ...] = (15000,)  # iterations at which the grid is upsampled (geometric steps to `resolution`)
     inv_s_start: float = 200.0  # NeuS s at iteration 0
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
-    lr_sdf: float = 2e-3  # Adam learning rate of the SDF grid
+    lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
     tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient
     position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
