@@ -43,7 +43,7 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
 SDF_CFG = FineSDFConfig(
     iterations=20, batch_rays=256, resolution_start=20, resolution=24, upsample_at=(10,), log_every=5,
     checkpoint_every=5, net_width=16, net_depth=1, feature_channels=4, position_freqs=2, viewdir_freqs=2,
-    inv_s_start=20.0, inv_s_end=60.0, lr_sdf=5e-3,
+    inv_s_start=20.0, inv_s_end=60.0, lr_sdf=1e-2,  # (the blend second moment: 2x per-entry Adam's 5e-3)
 )  # fmt: skip
 CFG = NeuSGConfig(gaussian_phase_every_frac=0.5, gaussian_phase_steps_frac=0.3, gaussian_rotation_lr=0.02,
                   gaussian_scaling_lr=0.02, gaussian_backend="torch")  # fmt: skip
