@@ -31,7 +31,7 @@ SplineOrientation = Literal["interpolate", "look_at"]
 class ExpandPosesConfig:
     """ExpandPoses: how many new poses and how they are made."""
 
-    mode: ExpandMode = "spline"  # spline = between the training cameras, perturb = jittered around them, parallax = spline at other elevations
+    mode: ExpandMode = "spline"  # spline (between the training cameras) | perturb (jittered) | parallax (other elevations)
     n_views: int = 10  # number of new poses (paper: 10 novel renders per cycle)
     spline_orientation: SplineOrientation = "interpolate"  # interpolate = rotation spline, look_at = aim at centre
     closed_max_gap_deg: float = 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this

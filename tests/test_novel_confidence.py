@@ -20,7 +20,8 @@ from tests.test_gaussians_train import make_scene
 
 def camera(eye, res: int = 24) -> View:
     K = np.array([[res * 1.2, 0, res / 2], [0, res * 1.2, res / 2], [0, 0, 1.0]])
-    return View("v", K, look_at(np.asarray(eye, float), np.zeros(3), np.array([0.0, 1.0, 0.0])), res, res, image=None)  # type: ignore[arg-type]
+    c2w = look_at(np.asarray(eye, float), np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    return View("v", K, c2w, res, res, image=None)  # type: ignore[arg-type]
 
 
 def test_alpha_certainty_and_depth_agreement():
