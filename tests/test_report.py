@@ -235,12 +235,12 @@ def test_report_tolerates_missing_inputs(tmp_path, monkeypatch, caplog):
 # -- in a browser ------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def chromium() -> str:
-    """Debian's headless Chromium, installed with apt-get when missing (root only; skipped otherwise)."""
+    """Debian's headless Chromium, installed with apt-get when missing (root only, as the local Slurm cluster)."""
     found = shutil.which("chromium")
     if found:
         return found
     if os.geteuid() != 0 or not shutil.which("apt-get"):
-        pytest.skip("chromium missing, and installing it needs root and apt-get")
+        pytest.fail("chromium missing, and installing it needs root and apt-get: install Debian's chromium")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
     subprocess.run(["apt-get", "update", "-qq"], check=True, env=env, timeout=600)
     subprocess.run(["apt-get", "install", "-y", "-qq", "--no-install-recommends", "chromium"], check=True, env=env,

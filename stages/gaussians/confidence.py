@@ -25,18 +25,12 @@ def alpha_certainty(alpha: np.ndarray) -> np.ndarray:
     return np.abs(2.0 * np.clip(alpha, 0.0, 1.0) - 1.0)
 
 
-def view_z(view: View) -> np.ndarray:
-    """[H, W] cosine between each pixel's unit ray and the camera's optical axis (z-depth = distance * this)."""
-    _, dirs = view.rays()
-    return dirs @ view.c2w[:3, 2]
-
-
 def mesh_depth(rc: o3d.t.geometry.RaycastingScene, view: View) -> np.ndarray:
     """[H, W] z-depth of the mesh in ``view`` (inf where the ray misses it)."""
     origins, dirs = view.rays()
     hits = rc.cast_rays(o3d.core.Tensor(np.concatenate([origins, dirs], -1).reshape(-1, 6)))
     t = hits["t_hit"].numpy().reshape(view.height, view.width)
-    return t * view_z(view)
+    return t * (dirs @ view.c2w[:3, 2])  # distance along the unit ray -> z-depth
 
 
 def depth_agreement(depth: np.ndarray, present: np.ndarray, mesh_z: np.ndarray, tolerance: float) -> np.ndarray:
@@ -53,7 +47,8 @@ def nearest_view_angle(view: View, depth: np.ndarray, present: np.ndarray, train
     """[H, W] angle (degrees) at the rendered point between this pixel's ray and the ray from the nearest training
     camera; pixels without a rendered surface use the object centre as their point."""
     origins, dirs = view.rays()  # [H, W, 3]
-    point = np.where(present[..., None], origins + dirs * (depth / np.maximum(view_z(view), 1e-6))[..., None], centre)
+    cos_z = np.maximum(dirs @ view.c2w[:3, 2], 1e-6)  # z-depth -> distance along the unit ray
+    point = np.where(present[..., None], origins + dirs * (depth / cos_z)[..., None], centre)
     to_this = origins - point
     to_this /= np.maximum(np.linalg.norm(to_this, axis=-1, keepdims=True), 1e-9)
     best = np.full(depth.shape, -1.0)
