@@ -31,6 +31,7 @@ RESULTS = ROOT / "bench" / "results"
 SHAPES = ROOT.parent / "shared" / "data" / "gt_shapes"
 sys.path.insert(0, str(ROOT))
 
+from pictures import mesh_strips, write_picture  # noqa: E402
 from run_info import stamp  # noqa: E402
 
 SCENES = ["demo", "cow", "fandisk", "rocker_arm", "homer"]
@@ -84,32 +85,6 @@ def metrics_row(task: Any) -> dict[str, Optional[float]]:
         "nc": mesh.get("normal_consistency"),
         "psnr": images.get("psnr"),
     }
-
-
-def picture(scene_task: Any, meshes: list[tuple[str, Path]], out: Path) -> None:
-    """Every mesh from the report's 4 preview directions (rows), ground truth first, labelled, as one JPEG."""
-    import cv2
-
-    from stages.report import load_mesh, preview_cameras, shade_mesh
-    from stages.scene.model import Scene
-
-    scene = Scene.load(scene_task.folder.root)
-    rows = ([("ground truth", scene.gt_mesh)] if scene.gt_mesh is not None else []) + meshes
-    loaded = [(label, load_mesh(path)) for label, path in rows]
-    loaded = [(label, m) for label, m in loaded if m is not None]
-    if not loaded:
-        return
-    box = np.clip(loaded[0][1].bounds, scene.bbox[0], scene.bbox[1])
-    cams = preview_cameras(scene, box if np.all(box[1] > box[0]) else scene.bbox)
-    strips = []
-    for label, mesh in loaded:
-        strip = np.concatenate(shade_mesh(mesh, cams), 1)
-        cv2.putText(strip, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        strips.append(strip)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    image = cv2.cvtColor(np.concatenate(strips, 0), cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(out), image, [cv2.IMWRITE_JPEG_QUALITY, 88]):
-        raise OSError(f"{out}: could not write the picture")
 
 
 def fmt(v: Any, digits: int = 4) -> str:
@@ -195,7 +170,9 @@ def main() -> None:
                     continue
                 meshes = [(m, t.upstream()["mesh"].folder.root / "mesh.ply") for m, t in done
                           if "mesh" in t.upstream()]  # fmt: skip
-                picture(done[0][1].upstream()["scene"], meshes, args.results / "quality" / f"{name}_{views}.jpg")
+                strips = mesh_strips(done[0][1].upstream()["scene"].folder.root, meshes)
+                if strips:
+                    write_picture(strips, args.results / "quality" / f"{name}_{views}.jpg")
 
     meta = {**stamp(), "config": args.config, "set": args.set,
             "machine": "shared 2-core CPU", "wall_s": round(elapsed, 1)}  # fmt: skip

@@ -74,8 +74,9 @@ class PointAnchor:
         return cls(t(xyz), weight, ends, origins, free_weight, seed, batch)
 
     def draw(self, n: int, g: torch.Generator) -> Optional[Tensor]:
-        """Indices of this step's batch out of ``n`` rows (None: all of them)."""
-        return torch.randperm(n, generator=g, device=g.device)[: self.batch] if n > self.batch else None
+        """Indices of this step's batch out of ``n`` rows, drawn with replacement (None: all of them). A permutation
+        of all rows would cost ~10 ms a step for DTU's ~260k stereo points, more than the batch's own loss."""
+        return torch.randint(n, (self.batch,), generator=g, device=g.device) if n > self.batch else None
 
     def free_samples(self, model: SDFModel, g: torch.Generator) -> Tensor:
         """[S, 3] random points of (a batch of) the camera-to-point segments, short of the points, inside the hull."""

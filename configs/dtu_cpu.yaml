@@ -1,0 +1,25 @@
+# DTU on a laptop CPU: budgets only, layered over configs/dtu.yaml (which sets the scene and the method's settings):
+#   surfacesplat run SurfaceSplatCycle --scene ../shared/data/dtu_scan24 --config configs/dtu.yaml --config configs/dtu_cpu.yaml
+# One cycle on scan24 (5 views at 1/4 resolution) in <= 30 min on 2 cores (bench/results/dtu_cpu.md).
+stereo:
+  depth_planes: 128     # planes per view and normal, instead of 192
+coarse_sdf:
+  resolution: 64        # 64^3 grid instead of 96^3
+  iterations: 1500      # instead of 10k
+  batch_rays: 1024      # instead of 8192
+  net_width: 64         # smaller colour MLP
+  net_depth: 2          # smaller colour MLP
+  render_test: false    # no coarse renders of the 25 held-out views (the fine SDF's and the 3DGS's are scored)
+mesh:
+  resolution: 256       # marching cubes at 256^3 instead of 512^3
+fine_sdf:
+  resolution_start: 80  # 80^3 -> 112^3 instead of 160^3 -> 256^3
+  resolution: 112       # final grid
+  upsample_at: [600]    # one upsampling step
+  iterations: 1200      # instead of 20k
+  batch_rays: 1024      # instead of 8192
+  net_width: 64         # smaller colour MLPs
+  net_depth: 2          # smaller colour MLPs
+gaussians:
+  iterations: 800       # instead of 7000 (graphdeco's schedule scales with the run)
+  max_gaussians: 50000  # cap on the model size
