@@ -30,6 +30,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="extra overrides")
     args = parser.parse_args()
     sets = [a for s in args.set for a in ("--set", s)]
+    ran_at = stamp()  # before this bench writes into bench/results (which would mark the tree dirty)
     start = time.time()
     subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "Ablation", "--scene", "demo", "--config",
                     args.config, "--workdir", args.workdir, "--workers", str(args.workers), *sets], cwd=ROOT,
@@ -43,8 +44,8 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     shutil.copy2(folder / "ablation.csv", RESULTS / "ablation.csv")
     data = json.loads((folder / "ablation.json").read_text())
-    (RESULTS / "ablation.json").write_text(json.dumps({**stamp(), "config": args.config, "rows": data}, indent=1))
-    text = (f"# Ablation on the demo scene ({args.config})\n\n{stamp_line()}\n\n" + (folder / "ablation.md").read_text()
+    (RESULTS / "ablation.json").write_text(json.dumps({**ran_at, "config": args.config, "rows": data}, indent=1))
+    text = (f"# Ablation on the demo scene ({args.config})\n\n{stamp_line(ran_at)}\n\n" + (folder / "ablation.md").read_text()
             + f"\nChamfer in normalised units (mug ~1 unit tall); F1 / precision / recall at 1% of the GT bbox "
               f"diagonal; PSNR of 3DGS renders (SDF renders for SDF-only and NeuSG) on the held-out views.\n"
               f"Wall time of this run: {elapsed / 60:.1f} min with {args.workers} workers on a shared 2-core CPU.\n")

@@ -144,10 +144,11 @@ def write_report(rows: list[dict], times: dict[str, float], gs: dict, args, cfg:
                   fmt(r.get("l_align"), ".3f"), f"{r['seconds']:.0f}", fmt(r.get("load"), ".1f")]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     neusg = [r for r in rows if "phases" in r]
+    ran_at = stamp()  # before this bench writes into bench/results (which would mark the tree dirty)
     text = [
         "# NeuSG on the demo scene",
         "",
-        stamp_line(),
+        stamp_line(ran_at),
         "",
         f"`.venv/bin/python bench/neusg.py --config {args.config}" + (f" --set '{args.set}'" if args.set else "") + "`",
         "",
@@ -170,7 +171,7 @@ def write_report(rows: list[dict], times: dict[str, float], gs: dict, args, cfg:
                     f"({r['gaussian_seconds']:.0f} s of {r['seconds']:.0f} s). Target: <= {TARGET_NEUSG_S:.0f} s "
                     "per NeuSG run on 2 CPU cores.")  # fmt: skip
     (RESULTS / "neusg.md").write_text("\n".join(text) + "\n")
-    (RESULTS / "neusg.json").write_text(json.dumps({**stamp(), "rows": rows, "upstream_seconds": times,
+    (RESULTS / "neusg.json").write_text(json.dumps({**ran_at, "rows": rows, "upstream_seconds": times,
                                                      "neusg": cfg["neusg"], "fine_sdf": cfg["fine_sdf"]}, indent=1))
     print("\n".join(text))
 

@@ -24,7 +24,7 @@ def stamp() -> dict[str, str]:
     return {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M")}
 
 
-def stamp_line() -> str:
-    """The same as one Markdown line."""
-    s = stamp()
+def stamp_line(s: dict[str, str] | None = None) -> str:
+    """The same (or a stamp taken earlier, e.g. before the bench wrote its files) as one Markdown line."""
+    s = s or stamp()
     return f"Commit {s['commit']}, {s['date']}."
