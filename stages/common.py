@@ -77,11 +77,12 @@ def duration(seconds: float) -> str:
 
 
 def log_eta(desc: str, done: int, total: int, seconds: float) -> None:
-    """One console line: ``coarse SDF: ~3 min 52 s left at 12 it/s`` (``done`` steps took ``seconds``)."""
+    """One console line: ``coarse SDF: ~3 min 52 s left at 12 it/s`` (``done`` steps took ``seconds``); a loop
+    slower than a step a second reads ``plane sweep: ~1 min 48 s left at 36 s/it``."""
     rate = done / max(seconds, 1e-9)
+    speed = (f"{rate:.1f} it/s" if rate < 10 else f"{rate:.0f} it/s") if rate >= 1 else f"{1 / rate:.0f} s/it"
     with tqdm.external_write_mode(file=sys.stderr):  # clear the bars, write the line, redraw them
-        logger.info("%s: ~%s left at %s it/s", desc, duration((total - done) / rate),
-                    f"{rate:.1f}" if rate < 10 else f"{rate:.0f}", extra=CONSOLE)
+        logger.info("%s: ~%s left at %s", desc, duration((total - done) / rate), speed, extra=CONSOLE)
 
 
 def track(

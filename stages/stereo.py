@@ -302,7 +302,7 @@ def run_stereo_points(
     images = [gray(c, device) for c in colours]
     masks = [torch.as_tensor(v.load_mask(), device=device) if v.mask else None for v in views]
     depths, scores = [], []
-    for r in track(range(len(views)), len(views), "plane sweep", lambda f, m: progress(0.9 * f, m)):
+    for r in track(range(len(views)), len(views), "plane sweep", lambda f, m: progress(0.9 * f, m), eta=True):
         sources = select_sources(views, r, cfg)
         if not sources:
             logger.warning("stereo: no source view within %g degrees of %s", cfg.max_source_angle, views[r].name)

@@ -71,5 +71,11 @@ def test_a_long_loop_logs_its_eta_once_on_the_console(monkeypatch: pytest.Monkey
     assert record.console and re.fullmatch(r"toy loop: ~\d+\.\d s left at \d+(\.\d)? it/s", record.getMessage())
 
 
+def test_a_slow_loop_states_seconds_per_step(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="stages"):
+        common.log_eta("plane sweep", 1, 5, 36.0)
+    assert caplog.records[0].getMessage() == "plane sweep: ~2 min 24 s left at 36 s/it"
+
+
 def test_durations_read_well() -> None:
     assert [common.duration(s) for s in (4.24, 192, 3900)] == ["4.2 s", "3 min 12 s", "1 h 05 min"]
