@@ -118,24 +118,25 @@ def picture(scene_dir: Path, mesh_ply: Path, out: Path) -> None:
     cv2.imwrite(str(out), cv2.cvtColor(np.concatenate(cols, 1), cv2.COLOR_RGB2BGR))
 
 
-def write_report(rows: dict) -> None:
-    """Merge ``rows`` into the stored results (variants not run keep their last rows) and write both tables."""
+def write_report(rows: dict, ran_at: dict[str, str]) -> None:
+    """Merge ``rows`` into the stored results (variants not run keep their last rows, each with the commit it ran at)
+    and write both tables."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     stored = RESULTS / "dtu_coarse.json"
     rows = {**(json.loads(stored.read_text()) if stored.is_file() else {}), **rows}
     rows = {name: rows[name] for name in VARIANTS if name in rows}  # (the stored "run" stamp is replaced)
-    stored.write_text(json.dumps({**rows, "run": stamp()}, indent=1))
+    stored.write_text(json.dumps({**rows, "run": ran_at}, indent=1))
     lines = [
         "# Coarse SDF on DTU scan24: 5 training views (25, 22, 28, 40, 44) at 1/4 resolution, 25 held-out views",
         "",
-        stamp_line(),
+        stamp_line(ran_at) + " Each row names the commit it ran at (rows of variants not run this time are kept).",
         "",
         "`.venv/bin/python bench/dtu_coarse.py [--variants ...]` (CPU budget: " + ", ".join(CPU) + "; a variant's"
         " own overrides come after these)",
         "",
         "| variant | grid | iterations | held-out PSNR | train PSNR | train s | faces | components | watertight |"
-        " SfM pts median dist | SfM pts < 0.02 | stereo pts median dist | stereo pts < 0.02 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " SfM pts median dist | SfM pts < 0.02 | stereo pts median dist | stereo pts < 0.02 | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         dist = " | ".join(f"{r[k]['median']:.4f} | {r[k]['within_0.02']:.2f}" for k in REFERENCES)
@@ -143,7 +144,7 @@ def write_report(rows: dict) -> None:
         lines.append(
             f"| {name} | {given['coarse_sdf.resolution']}^3 | {given['coarse_sdf.iterations']} "
             f"| {r['test_psnr']:.2f} | {r['train_psnr']:.2f} | {r['train_seconds']:.0f} | {r['faces']} "
-            f"| {r['components']} | {r['watertight']} | {dist} |"
+            f"| {r['components']} | {r['watertight']} | {dist} | {r.get('commit', 'before stamps')} |"
         )
     lines += ["", "Distances in normalised units (the object fits the unit sphere; a voxel is about 0.05 at 40^3, 0.02 at 96^3). A",
               "variant anchored to a point set trains on it: for sfm_anchor only the stereo distance is held out, for",
@@ -159,6 +160,7 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS), help="variants to run")
     args = ap.parse_args()
     workdir, scene = Path(args.workdir), Path(args.scene)
+    ran_at = stamp()  # before this bench writes into bench/results (which would mark the tree dirty)
     rows = {}
     for name in args.variants:
         overrides = CPU + VARIANTS[name]
@@ -171,12 +173,12 @@ def main() -> None:
         rows[name] = {
             "overrides": overrides, "wall_seconds": wall, "test_psnr": coarse["test_psnr"],
             "train_psnr": coarse["final_psnr"], "train_seconds": coarse["train_seconds"], "faces": mesh["n_faces"],
-            "components": mesh["n_components"], "watertight": mesh["watertight"],
+            "components": mesh["n_components"], "watertight": mesh["watertight"], "commit": ran_at["commit"],
         }  # fmt: skip
         for key, stage in REFERENCES.items():
             points_ply = stage_dirs(workdir, scene, overrides, stage)[stage] / "points3D.ply"
             rows[name][key] = point_distance(points_ply, mesh_ply)
-    write_report(rows)
+    write_report(rows, ran_at)
 
 
 if __name__ == "__main__":
