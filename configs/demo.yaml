@@ -28,7 +28,6 @@ fine_sdf:
   net_depth: 2          # smaller colour MLPs
   position_freqs: 4     # smaller positional encoding of the geometry colour net
   lr_feature: 0.03      # calmer feature grid (as coarse_sdf)
-  inv_s_start: 200.0    # continue from the coarse schedule's end
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
   tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient
   grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient (as coarse_sdf)
