@@ -101,6 +101,8 @@ def main() -> None:
     parser.add_argument("--name", default="pipeline", help="results stem: bench/results/<name>.md / .json / .jpg")
     args = parser.parse_args()
     configs = args.config or ["configs/demo.yaml"]
+    ran_at = stamp()  # before this bench writes into bench/results (which would mark the tree dirty)
+    stem = args.name if args.cycles == 1 else f"{args.name}_{args.cycles}cycles"
     workdir = Path(args.workdir)
     shutil.rmtree(workdir, ignore_errors=True)
     cmd = ["run", "SurfaceSplatCycle", "--scene", args.scene, "--workdir", str(workdir), "--cycles", str(args.cycles),
@@ -128,7 +130,7 @@ def main() -> None:
         "metrics": {"chamfer": (metrics.get("mesh") or {}).get("chamfer"),
                     "psnr": ((metrics.get("images") or {}).get("mean") or {}).get("psnr")},
     }
-    picture(stages, RESULTS / f"{args.name}.jpg")
+    picture(stages, RESULTS / f"{stem}.jpg")
     source = Path(args.scene)
     if (source / "cameras_sphere.npz").exists():  # a DTU source: check the world-frame mesh against its own cameras
         prepared = [folder for m, folder in stages if m["stage"] == "PrepareScene"][-1]
@@ -148,19 +150,18 @@ def main() -> None:
         f"- identical rerun: **{rerun:.2f} s** (target < {TARGET_RERUN_S:.0f} s:"
         f" {'met' if rerun < TARGET_RERUN_S else 'NOT met'})",
         f"- final metrics: Chamfer {summary['metrics']['chamfer']}, PSNR {summary['metrics']['psnr']}",
-        f"- picture: `bench/results/{args.name}.jpg`",
+        f"- picture: `bench/results/{stem}.jpg`",
         *([f"- `result/mesh.ply` (world frame) projected with the source's own cameras (`cameras_sphere.npz`"
            f" `world_mat`) onto the {len(summary['dtu_alignment']['per_view'])} held-out views: silhouette IoU with"
            f" their masks {summary['dtu_alignment']['mean_iou']:.3f} (mean)"] if "dtu_alignment" in summary else []),
         "",
-        "Machine: shared 2-core CPU; numbers are single runs. " + stamp_line(),
+        "Machine: shared 2-core CPU; numbers are single runs. " + stamp_line(ran_at),
     ]
     text = "\n".join(lines) + "\n"
     print(text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = args.name if args.cycles == 1 else f"{args.name}_{args.cycles}cycles"
     (RESULTS / f"{stem}.md").write_text(text)
-    (RESULTS / f"{stem}.json").write_text(json.dumps({**stamp(), **summary}, indent=1))
+    (RESULTS / f"{stem}.json").write_text(json.dumps({**ran_at, **summary}, indent=1))
 
 
 if __name__ == "__main__":
