@@ -153,13 +153,13 @@ def measure(kind: str, resolution: int, rays: int, steps: int, work: Path, devic
     if kind == "coarse":
         cfg = CoarseSDFConfig(resolution=resolution, batch_rays=rays, iterations=2 * steps)
         cfg.inv_s_start = cfg.inv_s_end = (cfg.inv_s_start + cfg.inv_s_end) / 2
-        fcfg = FineSDFConfig(resolution_start=resolution, resolution=resolution, upsample_at=())
+        fcfg = FineSDFConfig(resolution_start=resolution, resolution=resolution, upsample_at_frac=())
         model = fine_initial_model(work / "coarse" / "sdf.h5", fcfg, device)  # the demo SDF at this resolution
         model.features = model.features.new_zeros(model.geom.n_points, cfg.feature_channels)
         model.color = ColorModel("feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs)
         model.color.to(device)
     else:
-        cfg = FineSDFConfig(resolution_start=resolution, resolution=resolution, batch_rays=rays, upsample_at=(),
+        cfg = FineSDFConfig(resolution_start=resolution, resolution=resolution, batch_rays=rays, upsample_at_frac=(),
                             iterations=2 * steps)  # fmt: skip
         cfg.inv_s_start = cfg.inv_s_end = (cfg.inv_s_start + cfg.inv_s_end) / 2
         model = fine_initial_model(work / "coarse" / "sdf.h5", cfg, device)

@@ -21,7 +21,7 @@ mesh:
 fine_sdf:
   resolution_start: 80  # 80^3 -> 96^3 instead of 160^3 -> 256^3 (CPU budget: <= 3 min on 2 cores)
   resolution: 96        # final grid
-  upsample_at: [300]    # one progressive upsampling step
+  upsample_at_frac: [0.6]  # one progressive upsampling step, at 300
   iterations: 500       # instead of 20k
   batch_rays: 1024      # instead of 8192
   net_width: 64         # smaller colour MLPs

@@ -15,7 +15,7 @@ mesh:
 fine_sdf:
   resolution_start: 80  # 80^3 -> 112^3 instead of 160^3 -> 256^3
   resolution: 112       # final grid
-  upsample_at: [600]    # one upsampling step
+  upsample_at_frac: [0.5]  # one upsampling step, half-way
   iterations: 1200      # instead of 20k
   batch_rays: 1024      # instead of 8192
   net_width: 64         # smaller colour MLPs

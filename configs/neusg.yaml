@@ -10,7 +10,6 @@
 fine_sdf:
   iterations: 500000    # NeuSG's 500k SDF steps (the grid converges much sooner; lower it with the baseline in mind)
   batch_rays: 1024      # NeuSG: 1024 rays a step
-  upsample_at: [375000] # progressive upsampling 160^3 -> 256^3 at 3/4 of the run, as the fine stage's default
 
 gaussians:
   iterations: 30000     # NeuSG starts from a fully trained 3DGS (graphdeco's 30k steps; densify until half of it)

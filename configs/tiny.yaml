@@ -23,7 +23,7 @@ mesh:
 fine_sdf:
   resolution_start: 24  # tiny grids
   resolution: 32        # tiny grids
-  upsample_at: [15]     # exercises the progressive upsampling
+  upsample_at_frac: [0.5]  # exercises the progressive upsampling (step 15)
   iterations: 30        # seconds
   batch_rays: 256       # small batches
   net_width: 32         # tiny colour MLPs

@@ -199,7 +199,7 @@ CONFIG_CASES = [
     Case("view-index-not-int", "demo", ("'scene.train_views'", "expected an integer"),
          args=S("scene.train_views=[0,x]")),
     Case("views-not-a-list", "demo", ("'scene.train_views'", "list"), args=S("scene.train_views=5")),
-    Case("upsample-not-a-list", "demo", ("'fine_sdf.upsample_at'", "list"), args=S("fine_sdf.upsample_at=15")),
+    Case("upsample-not-a-list", "demo", ("'fine_sdf.upsample_at_frac'", "list"), args=S("fine_sdf.upsample_at_frac=0.5")),
     Case("lr-not-a-number", "demo", ("'coarse_sdf.lr_sdf'", "expected a number"), args=S("coarse_sdf.lr_sdf=fast")),
     Case("lr-zero", "demo", ("'coarse_sdf.lr_sdf'", "> 0"), args=S("coarse_sdf.lr_sdf=0")),
     Case("ratio-above-1", "demo", ("'coarse_sdf.fg_ratio'", "<= 1"), args=S("coarse_sdf.fg_ratio=1.5")),

@@ -41,7 +41,7 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
 
 
 SDF_CFG = FineSDFConfig(
-    iterations=20, batch_rays=256, resolution_start=20, resolution=24, upsample_at=(10,), log_every=5,
+    iterations=20, batch_rays=256, resolution_start=20, resolution=24, upsample_at_frac=(0.5,), log_every=5,
     checkpoint_every=5, net_width=16, net_depth=1, feature_channels=4, position_freqs=2, viewdir_freqs=2,
     inv_s_start=20.0, inv_s_end=60.0, lr_sdf=1e-2,  # (the blend second moment: 2x per-entry Adam's 5e-3)
 )  # fmt: skip
@@ -148,7 +148,7 @@ def test_joint_run_with_extra_views(inputs, tmp_path):
     extra = write_sphere_scene(tmp_path / "novel", n_train=3, n_test=0, resolution=20, split="extra", seed=3)
     out = tmp_path / "out"
     out.mkdir()
-    sdf_cfg = replace(SDF_CFG, iterations=10, upsample_at=(), render_test=False)
+    sdf_cfg = replace(SDF_CFG, iterations=10, upsample_at_frac=(), render_test=False)
     cfg = replace(CFG, gaussian_phase_every_frac=1.0, gaussian_phase_steps_frac=0.2)  # one phase of 2 steps, at the end
     res = run_joint_sdf(inputs["scene"], inputs["sdf"], inputs["gaussians"], cfg, sdf_cfg, MESH, out,
                         extra_scene_dirs=[extra])  # fmt: skip

@@ -201,7 +201,7 @@ def test_fine_stage_consumes_extra_views(scene_dir, tmp_path):
     init = tmp_path / "init.h5"
     write_sdf_h5(init, SDFVolume(geom, sphere_sdf(geom, CENTRE, 0.55).numpy()), "coarse", {})
     extra = write_sphere_scene(tmp_path / "novel", n_train=3, n_test=0, resolution=24, split="extra", seed=3)
-    cfg = FineSDFConfig(**SMALL, iterations=30, resolution_start=20, resolution=28, upsample_at=(15,),
+    cfg = FineSDFConfig(**SMALL, iterations=30, resolution_start=20, resolution=28, upsample_at_frac=(0.5,),
                         inv_s_start=60.0, inv_s_end=120.0, extra_weight=0.5)  # fmt: skip
     out = tmp_path / "fine"
     out.mkdir()
@@ -225,7 +225,7 @@ def test_fine_stage_starts_from_the_coarse_colours(scene_dir, tmp_path):
     cfg = coarse_cfg(iterations=20, diffuse_shortcut=True, render_test=False, resolution=20, hull_resolution=20)
     run_coarse_sdf(scene_dir, cfg, out)
     coarse = load_model(out / "sdf.h5", out / "color.pt")
-    fcfg = FineSDFConfig(**SMALL, resolution_start=20, resolution=20, upsample_at=(), diffuse_shortcut=True)
+    fcfg = FineSDFConfig(**SMALL, resolution_start=20, resolution=20, upsample_at_frac=(), diffuse_shortcut=True)
     fine = fine_initial_model(out / "sdf.h5", fcfg, torch.device("cpu"))
     assert fine.features.abs().mean() > 0.5 * coarse.features.abs().mean() > 0  # resampled (same bbox, ~same grid)
     view = Scene.load(scene_dir).test_views[0]
@@ -240,13 +240,13 @@ def test_second_cycle_continues_from_the_first_cycles_grid_and_sharpness(scene_d
     coarse, fine = tmp_path / "coarse", tmp_path / "fine"
     coarse.mkdir(), fine.mkdir()
     run_coarse_sdf(scene_dir, coarse_cfg(iterations=10, render_test=False, resolution=16, hull_resolution=16), coarse)
-    fcfg = FineSDFConfig(**SMALL, iterations=10, resolution_start=16, resolution=20, upsample_at=(5,),
+    fcfg = FineSDFConfig(**SMALL, iterations=10, resolution_start=16, resolution=20, upsample_at_frac=(0.5,),
                          inv_s_start=200.0, inv_s_end=300.0, render_test=False)
     run_fine_sdf(scene_dir, coarse / "sdf.h5", fcfg, MeshConfig(resolution=24), fine)
     first = read_sdf_h5(fine / "sdf.h5")
     assert continued_config(fcfg, read_sdf_h5(coarse / "sdf.h5")) == fcfg  # cycle 1 starts from the coarse SDF as set
     again = continued_config(fcfg, first)
-    assert (again.resolution_start, again.upsample_at) == (20, ())
+    assert (again.resolution_start, again.upsample_at_frac) == (20, ())
     assert again.inv_s_start == again.inv_s_end == pytest.approx(first.inv_s)  # s went 200 -> 300 in cycle 1
     model = fine_initial_model(fine / "sdf.h5", again, torch.device("cpu"))
     assert model.geom.shape == first.geom.shape and torch.allclose(model.sdf.view(-1), torch.from_numpy(first.sdf).view(-1))

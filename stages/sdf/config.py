@@ -78,7 +78,7 @@ class FineSDFConfig(SDFTrainConfig):
     iterations: int = 20000  # training iterations
     resolution_start: int = 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
     resolution: int = 256  # final grid resolution after progressive upsampling
-    upsample_at: tuple[int, ...] = (15000,)  # iterations at which the grid is upsampled (geometric steps to `resolution`)
+    upsample_at_frac: tuple[float, ...] = (0.75,)  # fractions of the run at which the grid is upsampled (geometric steps to `resolution`; 20k: 15000)
     inv_s_start: float = 200.0  # NeuS s at iteration 0
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
     lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)

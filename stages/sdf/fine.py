@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from stages import logger
-from stages.common import InputError, ProgressFn, no_progress
+from stages.common import InputError, ProgressFn, no_progress, steps_of
 from stages.scene.model import Scene, View
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.color import ColorModel
@@ -55,7 +55,7 @@ def load_extra_views(dirs: Sequence[Path]) -> list[View]:
 
 def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:
     """Iteration -> grid resolution of each progressive upsampling (geometric steps from start to final)."""
-    steps = sorted(cfg.upsample_at)
+    steps = sorted(steps_of(f, cfg.iterations) for f in cfg.upsample_at_frac)
     ratio = cfg.resolution / cfg.resolution_start
     return {it: int(round(cfg.resolution_start * ratio ** ((i + 1) / len(steps)))) for i, it in enumerate(steps)}
 
@@ -70,7 +70,7 @@ def continued_config(cfg: FineSDFConfig, init: SDFVolume) -> FineSDFConfig:
     if not cfg.continue_fine or init.stage not in ("fine", "neusg"):
         return cfg
     inv_s = max(cfg.inv_s_start, init.inv_s)
-    return replace(cfg, resolution_start=cfg.resolution, upsample_at=(), inv_s_start=inv_s,
+    return replace(cfg, resolution_start=cfg.resolution, upsample_at_frac=(), inv_s_start=inv_s,
                    inv_s_end=max(cfg.inv_s_end, inv_s))  # fmt: skip
 
 
@@ -96,7 +96,7 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     from the ``color.pt`` next to ``init_sdf`` where shapes match; otherwise features and networks start fresh.
     """
     vol = read_sdf_h5(init_sdf)
-    start = cfg.resolution_start if cfg.upsample_at else cfg.resolution
+    start = cfg.resolution_start if cfg.upsample_at_frac else cfg.resolution
     geom = GridGeometry.from_bbox(vol.geom.bbox, start)
     if geom.shape == vol.geom.shape:  # the same grid (a continued fine SDF): taken as it is, not resampled
         geom = vol.geom
