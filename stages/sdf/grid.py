@@ -207,7 +207,7 @@ _BILAP_COEFS = torch.tensor([42.0] + [-12.0] * 6 + [1.0] * 6 + [2.0] * 12)  # [2
 
 def tv_gradient(
     table: torch.Tensor, geom: GridGeometry, idx: torch.Tensor, w_tv: float, w_grad_tv: float
-) -> tuple[torch.Tensor, torch.Tensor, float]:
+) -> tuple[torch.Tensor, float]:
     """Gradient of the total-variation regularisers at points [U], Voxurf's ``total_variation_add_grad`` style.
 
     ``E = (w_tv * sum_edges |v_i - v_j|^2 + w_grad_tv * sum_a sum_edges |D_a v_i - D_a v_j|^2) / U`` has the
