@@ -92,6 +92,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
+  normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
@@ -143,6 +144,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
+  normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)

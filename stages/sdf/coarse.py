@@ -81,7 +81,7 @@ def initial_model(
     torch.manual_seed(cfg.seed)
     color = ColorModel(
         "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
-        diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent,
+        diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s, initialised from %s", geom.shape, geom.voxel_size,
                 "masks" if hull.from_masks else "frustums", "the visual hull" if use_hull else "a sphere")  # fmt: skip

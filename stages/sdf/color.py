@@ -40,6 +40,8 @@ class ColorModel(nn.Module):
     colour grid learns at the per-voxel learning rate from the first iteration instead of through the MLP.
     ``view_dependent=False`` leaves the view direction out of both nets: every view must see the same colour at a
     point, so with few views the geometry, not the colour net, has to explain the photos (shape-radiance ambiguity).
+    ``normal_input=False`` leaves the SDF normal out of both nets: the photometric loss then reaches the geometry only
+    through where the rays stop (multi-view consistency), not by tilting normals to paint per-pixel shading.
     """
 
     def __init__(
@@ -52,6 +54,7 @@ class ColorModel(nn.Module):
         position_freqs: int = 0,
         diffuse: bool = False,
         view_dependent: bool = True,
+        normal_input: bool = True,
     ):
         super().__init__()
         self.kind = kind
@@ -64,15 +67,18 @@ class ColorModel(nn.Module):
             position_freqs=position_freqs,
             diffuse=diffuse,
             view_dependent=view_dependent,
+            normal_input=normal_input,
         )
         self.diffuse = diffuse
         self.viewdir_freqs = viewdir_freqs
         self.position_freqs = position_freqs
         self.view_dependent = view_dependent
+        self.normal_input = normal_input
         n_dir = 3 * (1 + 2 * viewdir_freqs) if view_dependent else 0
-        self.feature_net = mlp(feature_channels + 3 + n_dir, width, depth, 3)
+        n_normal = 3 if normal_input else 0
+        self.feature_net = mlp(feature_channels + n_normal + n_dir, width, depth, 3)
         if kind == "dual":
-            self.geometry_net = mlp(3 * (1 + 2 * position_freqs) + n_dir + 1 + 3, width, depth, 3)
+            self.geometry_net = mlp(3 * (1 + 2 * position_freqs) + n_dir + 1 + n_normal, width, depth, 3)
 
     def forward(
         self,
@@ -84,11 +90,12 @@ class ColorModel(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Returns ``{"rgb": [N, 3]}`` and, for ``dual``, ``"rgb_geo"``: the first net's colour."""
         d = positional_encoding(dirs, self.viewdir_freqs) if self.view_dependent else dirs[:, :0]
-        logit = self.feature_net(torch.cat([features, normals, d], -1))
+        n = normals if self.normal_input else normals[:, :0]
+        logit = self.feature_net(torch.cat([features, n, d], -1))
         if self.diffuse:
             logit = logit + features[:, :3]
         if self.kind == "feature":
             return {"rgb": torch.sigmoid(logit)}
         x = positional_encoding(points, self.position_freqs)
-        geo = self.geometry_net(torch.cat([x, d, sdf[:, None], normals], -1))
+        geo = self.geometry_net(torch.cat([x, d, sdf[:, None], n], -1))
         return {"rgb": torch.sigmoid(geo.detach() + logit), "rgb_geo": torch.sigmoid(geo)}

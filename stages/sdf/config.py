@@ -43,6 +43,7 @@ class SDFTrainConfig:
     net_depth: int = 3  # hidden layers of the colour MLP(s)
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
+    normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
     grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
     smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)

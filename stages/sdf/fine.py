@@ -110,7 +110,7 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     torch.manual_seed(cfg.seed)
     color = ColorModel(
         "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs,
-        diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent,
+        diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)  # fmt: skip
     features = torch.zeros(geom.n_points, cfg.feature_channels, device=device)
     if cfg.carry_over:
