@@ -76,6 +76,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
+  sdf_warmup_frac: 0.0   # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
   inv_s_start: 5.0       # NeuS inverse standard deviation s at iteration 0
   inv_s_end: 205.0       # s at the last iteration (linear schedule)
@@ -129,6 +130,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
   lr_feature: 0.1        # Adam learning rate of the feature grid
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
+  sdf_warmup_frac: 0.0   # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
   inv_s_start: 200.0     # NeuS s at iteration 0
   inv_s_end: 1000.0      # NeuS s at the last iteration (linear schedule)

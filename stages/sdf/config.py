@@ -27,6 +27,7 @@ class SDFTrainConfig:
     sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
     lr_feature: float = 0.1  # Adam learning rate of the feature grid
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
+    sdf_warmup_frac: float = 0.0  # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
     inv_s_start: float = 5.0  # NeuS inverse standard deviation s at iteration 0
     inv_s_end: float = 205.0  # s at the last iteration (linear schedule)

@@ -191,6 +191,11 @@ class Trainer:
         """Exponential decay of every learning rate to ``lr_final_ratio`` at the last iteration."""
         return self.cfg.lr_final_ratio ** (it / max(self.cfg.iterations, 1))
 
+    def sdf_warmup(self, it: int) -> float:
+        """Linear ramp 0 -> 1 of the SDF's learning rate over the first ``sdf_warmup_frac`` of the run."""
+        ramp = self.cfg.sdf_warmup_frac * self.cfg.iterations
+        return min(1.0, it / ramp) if ramp > 0 else 1.0
+
     # -- one iteration -----------------------------------------------------------------------------------------------
     def step(self, it: int) -> StepStats:
         cfg, model = self.cfg, self.model
@@ -258,7 +263,7 @@ class Trainer:
             # reach there, but no sample reads it, so a surface grown there would be in the mesh and in no image
             movable = self.movable[sdf_rows]
             sdf_rows, sdf_grad = sdf_rows[movable], sdf_grad[movable]
-            self.sdf_opt.step(sdf_rows, sdf_grad, lr)
+            self.sdf_opt.step(sdf_rows, sdf_grad, lr * self.sdf_warmup(it))
             if self.raw_sdf is not None:
                 self._render_raw()
             self.feat_opt.step(gather.feat_rows, feat_grad, lr)
