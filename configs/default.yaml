@@ -68,7 +68,6 @@ visual_hull:            # VisualHull: space carving of the training masks, the c
 coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/config.py CoarseSDFConfig)
   iterations: 10000      # training iterations
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
-  pixel_jitter: false    # each training ray through a random point of its pixel instead of the centre
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid
@@ -122,7 +121,6 @@ mesh:                   # ExtractMesh: marching cubes + largest-component cleani
 fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extra views (stages/sdf/config.py FineSDFConfig)
   iterations: 20000      # training iterations
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
-  pixel_jitter: false    # each training ray through a random point of its pixel instead of the centre
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   feature_channels: 12   # channels of the colour feature grid

@@ -19,7 +19,6 @@ class SDFTrainConfig:
 
     iterations: int = 10000  # training iterations
     batch_rays: int = 8192  # rays per iteration, drawn at random from all training pixels
-    pixel_jitter: bool = False  # each training ray through a random point of its pixel instead of the centre
     step_ratio: float = 0.5  # ray-marching step in voxels
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
     feature_channels: int = 12  # channels of the colour feature grid

@@ -203,7 +203,7 @@ class Trainer:
         if self.occupancy is None or it % cfg.occupancy_every == 0:
             self.occupancy = model.occupancy(cfg.band_factor)
             self.band = None
-        batch = self.pool.batch(cfg.batch_rays, cfg.fg_ratio, self.generator, cfg.pixel_jitter)
+        batch = self.pool.batch(cfg.batch_rays, cfg.fg_ratio, self.generator)
         settings = RenderSettings(
             cfg.step_ratio * model.geom.voxel_size, self.background, cfg.weight_threshold, True, cfg.gradient
         )
