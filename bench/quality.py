@@ -7,7 +7,9 @@ Scenes: the built-in ``demo`` (128 px) and the four ground-truth shapes of ``../
 place, at 1/3 resolution: 133 px), with 10 and with 5 training views (``scene.n_train``), on ``configs/demo.yaml``.
 Methods (each one Evaluate task through the pipeline, so the cache makes a rerun cost only what changed):
 ``visual_hull``, ``coarse`` (the coarse SDF's cleaned mesh), ``sdf_only`` (coarse + fine SDF on the training views),
-``surfacesplat_1`` / ``surfacesplat_2`` (cycles) and ``gaussians_only`` (3DGS from the sparse points, TSDF mesh).
+``surfacesplat_1`` / ``surfacesplat_2`` (cycles), ``gaussians_only`` (3DGS from the sparse points, TSDF mesh) and
+``fine_from_truth`` (a diagnostic, not run by default: the fine SDF started from the ground-truth mesh's signed
+distance, one coarse step; how far training moves the truth, apart from what the start gets wrong).
 
 Per row: Chamfer (mean of accuracy and completeness, world units), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
 diagonal, normal consistency, held-out PSNR of the method's renders, the Chamfer ratio to the visual hull, and the
@@ -40,6 +42,7 @@ METHODS: dict[str, tuple[str, int, str]] = {
     "visual_hull": ("visual_hull", 1, ""),
     "coarse": ("coarse_sdf", 1, ""),
     "sdf_only": ("sdf_only", 1, ""),
+    "fine_from_truth": ("sdf_only", 1, "coarse_sdf.init=ground_truth coarse_sdf.iterations=1"),
     "surfacesplat_1": ("surfacesplat", 1, ""),
     "surfacesplat_2": ("surfacesplat", 2, ""),
     "gaussians_only": ("gaussians_only", 1, "sample_points.init=colmap"),
@@ -123,7 +126,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=SCENES, help="demo and/or gt_shapes scene names")
     parser.add_argument("--views", nargs="+", type=int, default=[10, 5], help="training-view counts")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=[m for m in METHODS if m != "fine_from_truth"],
+                        choices=list(METHODS))  # fmt: skip
     parser.add_argument("--config", default="configs/demo.yaml")
     parser.add_argument("--workdir", default="workdir/bench_quality", help="artifact root (stages are cached)")
     parser.add_argument("--workers", type=int, default=1)

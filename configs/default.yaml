@@ -108,7 +108,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   hull_resolution: 64    # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
   mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
-  init: auto             # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist, else the sphere)
+  init: auto             # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist, else the sphere) | ground_truth (signed distance to the scene's gt_mesh.ply: a diagnostic, bench/quality.py's fine_from_truth)
   init_radius: 0.75      # initial sphere radius as a fraction of the bbox's smallest half extent
   point_weight: 0.0      # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
   free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments (> 0 runs it too)

@@ -120,7 +120,7 @@ class CoarseSDF(SceneStage):
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
         coarse = self.cfg.get("coarse_sdf") or {}  # raw values: scheduling never imports the stage's modules
-        if coarse.get("init", "auto") != "sphere":
+        if coarse.get("init", "auto") in ("auto", "visual_hull"):
             up["hull"] = self.clone(VisualHull)
         if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
             stereo = coarse.get("anchor_points", "sparse") == "stereo"

@@ -180,3 +180,21 @@ def test_smooth_sparse_is_a_symmetric_mass_preserving_blur():
     rows, vals = G.smooth_sparse(geom, one, torch.ones(1, 1), kernel)
     k3 = kernel[:, None, None] * kernel[None, :, None] * kernel[None, None, :]
     assert torch.allclose(dense(rows, vals).view(geom.shape)[2:7, 3:8, 3:8], k3, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["feature", "dual"])
+def test_colour_without_normal_input_ignores_the_normal(kind):
+    torch.manual_seed(0)
+    n = 16
+    pts, dirs = torch.randn(n, 3), torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
+    sdf, feats = torch.randn(n), torch.randn(n, 4)
+    normals = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1, eps=1e-6).requires_grad_(True)
+    for normal_input in (True, False):
+        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_input=normal_input)
+        for layer in color.modules():  # non-zero last layers, so that the output depends on its inputs
+            if isinstance(layer, torch.nn.Linear):
+                torch.nn.init.normal_(layer.weight)
+        out = color(pts, dirs, sdf, normals, feats)
+        total = sum(v.sum() for v in out.values())
+        (grad,) = torch.autograd.grad(total, normals)
+        assert (grad.abs().max() > 1e-4) == normal_input

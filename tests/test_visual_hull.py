@@ -109,3 +109,19 @@ def test_coarse_sdf_starts_from_the_hull(sphere_dir, tmp_path):
         initial_model(scene, dataclasses.replace(cfg, init="visual_hull"), torch.device("cpu"))
     with pytest.raises(InputError, match="needs masks"):
         initial_model(scene, dataclasses.replace(cfg, init="visual_hull"), torch.device("cpu"), tmp_path / "x.h5")
+
+
+def test_coarse_sdf_starts_from_the_ground_truth_mesh(sphere_dir, tmp_path):
+    scene = Scene.load(sphere_dir)
+    cfg = CoarseSDFConfig(resolution=32, hull_resolution=32, net_width=16, net_depth=1, feature_channels=4,
+                          init="ground_truth")  # fmt: skip
+    with pytest.raises(InputError, match="gt_mesh"):
+        initial_model(scene, cfg, torch.device("cpu"))
+    trimesh.creation.icosphere(subdivisions=5, radius=RADIUS).apply_translation(CENTRE).export(tmp_path / "gt.ply")
+    scene.gt_mesh = tmp_path / "gt.ply"
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    pts = model.geom.points().view(-1, 3).double()
+    exact = (pts - torch.from_numpy(CENTRE)).norm(dim=-1) - RADIUS  # [V]
+    inside = model.hull & (exact.abs() < 2 * model.geom.voxel_size)  # the near-surface band the hull keeps
+    assert inside.sum() > 100
+    assert (model.sdf[inside, 0].double() - exact[inside]).abs().max() < 0.02 * RADIUS  # the icosphere's facets

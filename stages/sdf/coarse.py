@@ -49,6 +49,17 @@ def load_train_scene(scene_dir: Path) -> Scene:
     return scene
 
 
+def mesh_sdf(path: Path, geom: GridGeometry, device: torch.device) -> torch.Tensor:
+    """[X, Y, Z] signed distance (negative inside) of the grid points to a closed mesh (open3d, ray-parity sign)."""
+    import open3d as o3d
+
+    from stages.gaussians.sample import load_mesh, raycasting_scene
+
+    points = geom.points().numpy().reshape(-1, 3)
+    sdf = raycasting_scene(load_mesh(path)).compute_signed_distance(o3d.core.Tensor(points)).numpy()
+    return torch.from_numpy(sdf).to(device).view(*geom.shape)
+
+
 def initial_model(
     scene: Scene, cfg: CoarseSDFConfig, device: torch.device, init_sdf: Optional[Path] = None
 ) -> tuple[SDFModel, bool]:
@@ -72,7 +83,11 @@ def initial_model(
     if cfg.init == "visual_hull" and not use_hull:
         raise InputError(scene.root / "scene.json", "coarse_sdf.init=visual_hull needs masks, and no training "
                          "view has one (use coarse_sdf.init=sphere or auto)")  # fmt: skip
-    if use_hull:
+    if cfg.init == "ground_truth":
+        if scene.gt_mesh is None:
+            raise InputError(scene.root / "scene.json", "coarse_sdf.init=ground_truth needs the scene's gt_mesh.ply")
+        sdf = mesh_sdf(scene.gt_mesh, geom, device).view(-1)
+    elif use_hull:
         vol = read_sdf_h5(init_sdf)  # type: ignore[arg-type]
         sdf = resample(torch.from_numpy(vol.sdf).to(device), vol.geom, geom).view(-1)
     else:
@@ -83,8 +98,9 @@ def initial_model(
         "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)
+    start = {"ground_truth": "the ground-truth mesh"}.get(cfg.init, "the visual hull" if use_hull else "a sphere")
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s, initialised from %s", geom.shape, geom.voxel_size,
-                "masks" if hull.from_masks else "frustums", "the visual hull" if use_hull else "a sphere")  # fmt: skip
+                "masks" if hull.from_masks else "frustums", start)  # fmt: skip
     return SDFModel(
         geom=geom,
         sdf=sdf[:, None].contiguous(),

@@ -10,7 +10,7 @@ RgbLoss = Literal["mse", "l1"]
 TVRegion = Literal["touched", "band"]
 GradientMode = Literal["central", "trilinear"]
 AnchorPoints = Literal["sparse", "stereo"]
-SDFInit = Literal["auto", "sphere", "visual_hull"]
+SDFInit = Literal["auto", "sphere", "visual_hull", "ground_truth"]
 
 
 @dataclass
@@ -65,7 +65,7 @@ class CoarseSDFConfig(SDFTrainConfig):
     hull_resolution: int = 64  # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
     mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
-    init: SDFInit = "auto"  # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist)
+    init: SDFInit = "auto"  # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist) | ground_truth (the scene's gt_mesh.ply: a diagnostic of what training does to the truth)
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
     point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
     free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
