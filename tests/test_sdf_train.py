@@ -411,3 +411,20 @@ def test_normal_weight_without_priors_warns_once(tmp_path, caplog):
         "normal_weight 0.05 but the training views have no normal prior: the normal loss is off "
         "(scene.simulated_normals makes priors from a GT mesh)"
     ]
+
+
+def test_sdf_warmup_holds_the_sdf_while_the_colour_learns(scene_dir):
+    from stages.sdf.coarse import initial_model
+    from stages.sdf.rays import PixelPool
+    from stages.sdf.train import Trainer
+
+    scene = Scene.load(scene_dir)
+    cfg = coarse_cfg(render_test=False, iterations=10, sdf_warmup_frac=0.5, diffuse_shortcut=True)
+    model, _ = initial_model(scene, cfg, torch.device("cpu"))
+    trainer = Trainer(model, PixelPool(scene.train_views, [1.0] * 6, model.device), cfg, scene.background_rgb)
+    assert [trainer.sdf_warmup(it) for it in (0, 2, 5, 9)] == [0.0, 0.4, 1.0, 1.0]
+    sdf, features = model.sdf.clone(), model.features.clone()
+    trainer.step(0)
+    assert torch.equal(model.sdf, sdf) and not torch.equal(model.features, features)
+    trainer.step(1)
+    assert not torch.equal(model.sdf, sdf)
