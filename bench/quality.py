@@ -139,13 +139,16 @@ def main() -> None:
     import pipeline
     from pipeline.cli import run_tasks
 
+    # parallel workers: one torch thread each (two workers at torch's default thread count oversubscribe a 2-core
+    # machine: the fine stage ran at 1.4 s a step instead of 7 steps a second); ``threads`` is in no signature
+    threads = [] if args.workers == 1 or any(s.startswith("threads=") for s in args.set) else ["threads=1"]
     jobs = []  # (scene, views, method, task)
     for name in args.scenes:
         for views in args.views:
             scene, overrides = scene_args(name, views)
             for method in args.methods:
                 kind, cycle, extra = METHODS[method]
-                sets = " ".join([*overrides, *args.set, *([extra] if extra else [])])
+                sets = " ".join([*overrides, *threads, *args.set, *([extra] if extra else [])])
                 task = pipeline.Evaluate(scene=scene, config=args.config, set=sets, workdir=args.workdir,
                                          method=kind, cycle=cycle)  # fmt: skip
                 jobs.append((name, views, method, task))
