@@ -139,6 +139,8 @@ def main() -> None:
     import pipeline
     from pipeline.cli import run_tasks
 
+    run_stamp = stamp()  # before anything is written: the pictures would make the tree look dirty
+
     # parallel workers: one torch thread each (two workers at torch's default thread count oversubscribe a 2-core
     # machine: the fine stage ran at 1.4 s a step instead of 7 steps a second); ``threads`` is in no signature
     threads = [] if args.workers == 1 or any(s.startswith("threads=") for s in args.set) else ["threads=1"]
@@ -181,7 +183,7 @@ def main() -> None:
                 if strips:
                     write_picture(strips, args.results / "quality" / f"{name}_{views}.jpg")
 
-    meta = {**stamp(), "config": args.config, "set": args.set,
+    meta = {**run_stamp, "config": args.config, "set": args.set,
             "machine": "shared 2-core CPU", "wall_s": round(elapsed, 1)}  # fmt: skip
     path = args.results / "quality.json"
     old = json.loads(path.read_text()) if path.exists() else {"rows": []}
