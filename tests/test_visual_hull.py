@@ -122,6 +122,6 @@ def test_coarse_sdf_starts_from_the_ground_truth_mesh(sphere_dir, tmp_path):
     model, _ = initial_model(scene, cfg, torch.device("cpu"))
     pts = model.geom.points().view(-1, 3).double()
     exact = (pts - torch.from_numpy(CENTRE)).norm(dim=-1) - RADIUS  # [V]
-    inside = model.hull & (exact.abs() < 2 * model.geom.voxel_size)  # the near-surface band the hull keeps
-    assert inside.sum() > 100
-    assert (model.sdf[inside, 0].double() - exact[inside]).abs().max() < 0.02 * RADIUS  # the icosphere's facets
+    band = model.hull & (exact.abs() < 2 * model.geom.voxel_size)  # the near-surface band the hull keeps
+    assert band.sum() > 100
+    assert (model.sdf[band, 0].double() - exact[band]).abs().max() < 0.02 * RADIUS  # the icosphere's facets

@@ -98,7 +98,7 @@ def initial_model(
         "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)
-    start = {"ground_truth": "the ground-truth mesh"}.get(cfg.init, "the visual hull" if use_hull else "a sphere")
+    start = "the ground-truth mesh" if cfg.init == "ground_truth" else "the visual hull" if use_hull else "a sphere"
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s, initialised from %s", geom.shape, geom.voxel_size,
                 "masks" if hull.from_masks else "frustums", start)  # fmt: skip
     return SDFModel(
