@@ -70,6 +70,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+  section: sampled       # SDF at the ends of a sample's ray section: sampled from the grid (exact transmittance) | extrapolated with the gradient (NeuS)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.01           # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
@@ -95,6 +96,8 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  grad_smooth_support: spread  # where the blurred gradient acts: spread (every grid point it reaches) | read (the points the batch read)
+  grad_smooth_fade_frac: 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
@@ -123,6 +126,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+  section: sampled       # SDF at the ends of a sample's ray section: sampled from the grid (exact transmittance) | extrapolated with the gradient (NeuS)
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.004          # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
@@ -148,6 +152,8 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  grad_smooth_support: spread  # where the blurred gradient acts: spread (every grid point it reaches) | read (the points the batch read)
+  grad_smooth_fade_frac: 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

@@ -39,13 +39,14 @@ def test_composite_weights_match_cumprod():
     assert torch.allclose(composite_weights(alpha.view(-1), ray_id, 3), (alpha * trans).view(-1))
 
 
-@pytest.mark.parametrize("gradient", ["central", "trilinear"])
-def test_rendering_gradient_matches_finite_differences(gradient):
+@pytest.mark.parametrize("gradient, section", [("central", "extrapolated"), ("trilinear", "extrapolated"),
+                                               ("central", "sampled")])  # fmt: skip
+def test_rendering_gradient_matches_finite_differences(gradient, section):
     model = sphere_model(9, 0.45, (0.05, -0.02, 0.03), inv_s=8.0, dtype=torch.float64)
     model.sdf += 0.02 * torch.randn_like(model.sdf)
     o = torch.tensor([[2.0, 0.1, 0.05], [0.1, 2.0, -0.1], [-0.05, 0.2, 2.0]], dtype=torch.float64)
     d = -o / o.norm(dim=-1, keepdim=True)
-    settings = RenderSettings(0.09, torch.tensor([1.0, 0.5, 0.0]), 0.0, False, gradient)
+    settings = RenderSettings(0.09, torch.tensor([1.0, 0.5, 0.0]), 0.0, False, gradient, section)
     coef = {k: torch.randn(3, n, dtype=torch.float64) for k, n in [("rgb", 3), ("normal", 3), ("depth", 1), ("acc", 1)]}
 
     def loss(out) -> torch.Tensor:
@@ -79,6 +80,26 @@ def test_rendering_gradient_matches_finite_differences(gradient):
         down = loss(render_rays(model, o, d, settings)).item()
         model.features[i, 0] = base
         assert abs((up - down) / (2 * eps) - feat_dense[i, 0].item()) < 1e-5
+
+
+@pytest.mark.parametrize("section", ["extrapolated", "sampled"])
+def test_sampled_sections_telescope_the_transmittance(section):
+    """Sampled section ends: a ray's opacity is 1 - Phi(s f_min) / Phi(s f_entry) over the SDF at the section ends
+    (as the NeuS integral of the interpolated grid); extrapolated ends miss it where |grad f| varies."""
+    model = sphere_model(16, 0.6, (0.0, 0.0, 0.0), inv_s=6.0, dtype=torch.float64)
+    o = torch.tensor([[1.5, 0.25, -0.1]], dtype=torch.float64)
+    d = torch.nn.functional.normalize(-o + torch.tensor([[0.0, 0.3, 0.0]], dtype=torch.float64), dim=-1)
+    step = 0.05
+    out = render_rays(model, o, d, RenderSettings(step, torch.zeros(3), 0.0, False, "central", section))
+    box = torch.as_tensor(G.margin_box(model.geom))
+    t0 = (box[1, 0] - 1e-4 * model.geom.voxel_size - o[0, 0]) / d[0, 0]  # the ray enters through the +x face
+    ends = o + d * (t0 + step * torch.arange(80, dtype=torch.float64))[:, None]
+    f = G.sample_volume(model.sdf.view(*model.geom.shape), model.geom, ends)
+    f_min = f[: int(torch.argmin(f)) + 1].min()
+    phi = lambda x: torch.sigmoid(x * model.inv_s) + 1e-5  # noqa: E731
+    expected = 1 - phi(f_min) / phi(f[0])
+    error = abs(float(out["acc"][0] - expected))
+    assert error < 2e-4 if section == "sampled" else error > 2e-3
 
 
 def test_sphere_depth_matches_ray_sphere_hit():

@@ -9,6 +9,8 @@ from stages.sdf.optim import SecondMoment
 RgbLoss = Literal["mse", "l1"]
 TVRegion = Literal["touched", "band"]
 GradientMode = Literal["central", "trilinear"]
+SectionMode = Literal["extrapolated", "sampled"]
+BlurSupport = Literal["spread", "read"]
 AnchorPoints = Literal["sparse", "stereo"]
 SDFInit = Literal["auto", "sphere", "visual_hull", "ground_truth"]
 
@@ -21,6 +23,7 @@ class SDFTrainConfig:
     batch_rays: int = 8192  # rays per iteration, drawn at random from all training pixels
     step_ratio: float = 0.5  # ray-marching step in voxels
     gradient: GradientMode = "central"  # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
+    section: SectionMode = "sampled"  # SDF at the ends of a sample's ray section: sampled from the grid (consecutive sections share them: exact transmittance) | extrapolated with the gradient (NeuS; biased where |grad f| varies, see the README)
     feature_channels: int = 12  # channels of the colour feature grid
     lr_sdf: float = 1e-2  # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
     sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
@@ -46,6 +49,8 @@ class SDFTrainConfig:
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
     grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+    grad_smooth_support: BlurSupport = "spread"  # where the blurred gradient acts: spread (every grid point it reaches) | read (only the points the batch read)
+    grad_smooth_fade_frac: float = 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none (the blur shifts a converged surface outwards; smooth_render keeps its blur)
     smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

@@ -5,6 +5,12 @@ A cheap first pass (8 corners, analytic gradient, no autograd) gives every sampl
 whose weight is below ``weight_threshold`` are dropped, and only the rest are evaluated with the full stencil
 (56-point central-difference gradients, or the 8-corner analytic one), colour network and autograd. Dropped samples keep their first-pass alpha in the
 transmittance, so the compositing stays exact up to the dropped weights.
+
+Each sample stands for the ray section of one step centred on it; its opacity needs the SDF at the section's two ends.
+``section: sampled`` (default) interpolates the grid there, so consecutive sections share their ends and a ray's
+transmittance is exactly the NeuS integral of the interpolated grid. ``extrapolated`` (NeuS's formula) extends the
+sample's value with its gradient instead: on a grid the central-difference gradient is not the derivative of the
+trilinear values, the sections then overlap or leave gaps, and training drifts (see the README).
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ from stages.sdf.model import SDFModel
 # gather(idx [N, K]) -> (sdf values [N, K], feature rows of the 8 cell corners [N, 8, C]); K = 56 or 8
 Gather = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 GradientMode = Literal["central", "trilinear"]
+SectionMode = Literal["extrapolated", "sampled"]
 
 
 @dataclass
@@ -33,6 +40,7 @@ class RenderSettings:
     weight_threshold: float = 1e-4  # samples with a lower weight are skipped
     jitter: bool = False  # random offset of the first sample per ray (training) instead of half a step
     gradient: GradientMode = "central"  # SDF gradient: central differences (56-point stencil) or trilinear (8)
+    section: SectionMode = "sampled"  # SDF at a section's ends: sampled from the grid | extrapolated with the gradient (NeuS)
 
 
 @dataclass
@@ -105,8 +113,14 @@ def neus_alpha(sdf: torch.Tensor, grad: torch.Tensor, dirs: torch.Tensor, step: 
     ``-relu(-d . grad f)``, then ``alpha = (Phi(s f_prev) - Phi(s f_next)) / Phi(s f_prev)`` clipped to [0, 1].
     """
     cos = -torch.relu(-(dirs * grad).sum(-1))  # [N]
-    prev_cdf = torch.sigmoid((sdf - cos * step * 0.5) * inv_s)
-    next_cdf = torch.sigmoid((sdf + cos * step * 0.5) * inv_s)
+    return section_alpha(sdf - cos * step * 0.5, sdf + cos * step * 0.5, inv_s)
+
+
+def section_alpha(sdf_prev: torch.Tensor, sdf_next: torch.Tensor, inv_s: float) -> torch.Tensor:
+    """NeuS opacity ``(Phi(s f_prev) - Phi(s f_next)) / Phi(s f_prev)`` in [0, 1] of sections with SDF values [N] at
+    their ends. With the grid's own values at the ends (``section: sampled``) consecutive sections share them, so a
+    ray's transmittance telescopes to ``Phi(s f_last) / Phi(s f_first)`` wherever the SDF falls along it."""
+    prev_cdf, next_cdf = torch.sigmoid(sdf_prev * inv_s), torch.sigmoid(sdf_next * inv_s)
     return ((prev_cdf - next_cdf + 1e-5) / (prev_cdf + 1e-5)).clamp(0.0, 1.0)
 
 
@@ -160,12 +174,23 @@ def render_rays(
     # pass 2: the kept samples, full stencil, colour network, autograd
     pts, kdirs, cells = s.points[kept], sdirs[kept], cells[kept]
     central = settings.gradient == "central"
-    sdf_vals, feat_rows = gather(G.stencil_indices(geom, cells, with_gradient=central))
+    idx = G.stencil_indices(geom, cells, with_gradient=central)  # [M, 56 | 8], the sample's cell corners first
+    n_own = idx.shape[1]
+    if settings.section == "sampled":  # the 8 corners of each section end's cell follow
+        ends = [G.lookup(geom, pts + sign * 0.5 * settings.step * kdirs) for sign in (-1, 1)]
+        idx = torch.cat([idx, *(G.stencil_indices(geom, c, with_gradient=False) for c in ends)], 1)
+    sdf_vals, feat_rows = gather(idx)
+    own = sdf_vals[:, :n_own]
     if central:
-        sdf, grad = G.interpolate_sdf(sdf_vals, cells.weights, geom.voxel_size)
+        sdf, grad = G.interpolate_sdf(own, cells.weights, geom.voxel_size)
     else:
-        sdf, grad = G.interpolate_sdf_analytic(sdf_vals, cells, geom.voxel_size)
-    alpha = alpha1.to(sdf.dtype).index_put((kept,), neus_alpha(sdf, grad, kdirs, settings.step, model.inv_s))
+        sdf, grad = G.interpolate_sdf_analytic(own, cells, geom.voxel_size)
+    if settings.section == "sampled":
+        f_prev, f_next = ((sdf_vals[:, n_own + 8 * e:n_own + 8 * e + 8] * c.weights).sum(-1) for e, c in enumerate(ends))
+        alpha_kept = section_alpha(f_prev, f_next, model.inv_s)
+    else:
+        alpha_kept = neus_alpha(sdf, grad, kdirs, settings.step, model.inv_s)
+    alpha = alpha1.to(sdf.dtype).index_put((kept,), alpha_kept)
     weights = composite_weights(alpha, s.ray_id, n_rays)[kept]  # [M]
     normals = grad / grad.norm(dim=-1, keepdim=True).clamp(min=1e-8)
     colors = model.color(pts, kdirs, sdf, normals, G.interpolate_rows(feat_rows, cells.weights))
@@ -194,6 +219,7 @@ def render_sdf(
     weight_threshold: float = 1e-4,
     chunk: int = 4096,
     gradient: GradientMode = "central",
+    section: SectionMode = "sampled",
 ) -> dict[str, np.ndarray]:
     """Render a whole view (any camera) from a trained model.
 
@@ -206,6 +232,7 @@ def render_sdf(
         weight_threshold: samples with a lower weight are skipped.
         chunk: rays per chunk.
         gradient: SDF gradient used for the normals and the opacity (as in training).
+        section: how the opacity finds the SDF at a section's ends (as in training).
 
     Returns:
         ``rgb`` [H, W, 3] in [0, 1], ``acc`` [H, W], ``depth`` [H, W] camera z-depth (0 where empty),
@@ -215,7 +242,9 @@ def render_sdf(
     device = model.device
     o, d = (torch.from_numpy(a).to(device).view(-1, 3) for a in view.rays())
     bg = torch.zeros(3) if background is None else torch.as_tensor(np.asarray(background), dtype=torch.float32)
-    settings = RenderSettings(step_ratio * model.geom.voxel_size, bg.to(device), weight_threshold, False, gradient)
+    settings = RenderSettings(
+        step_ratio * model.geom.voxel_size, bg.to(device), weight_threshold, False, gradient, section
+    )
     occ = model.occupancy(band_factor)
     parts = [
         {k: v for k, v in render_rays(model, oc, dc, settings, occ).items() if k in ("rgb", "acc", "depth", "normal")}
