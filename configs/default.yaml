@@ -96,8 +96,6 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
-  grad_smooth_support: spread  # where the blurred gradient acts: spread (every grid point it reaches) | read (the points the batch read)
-  grad_smooth_fade_frac: 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
@@ -152,8 +150,6 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
-  grad_smooth_support: spread  # where the blurred gradient acts: spread (every grid point it reaches) | read (the points the batch read)
-  grad_smooth_fade_frac: 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

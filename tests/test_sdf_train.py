@@ -413,34 +413,6 @@ def test_normal_weight_without_priors_warns_once(tmp_path, caplog):
     ]
 
 
-def test_gradient_blur_fades_out_at_the_end_or_keeps_to_the_points_read(scene_dir):
-    from stages.sdf.coarse import initial_model
-    from stages.sdf.rays import PixelPool
-    from stages.sdf.train import Trainer
-
-    scene = Scene.load(scene_dir)
-    cfg = coarse_cfg(render_test=False, iterations=20, grad_smooth_sigma=1.0, grad_smooth_fade_frac=0.5,
-                     tv_sdf_weight=0.0, tv_grad_weight=0.0, diffuse_shortcut=True)  # fmt: skip
-    model, _ = initial_model(scene, cfg, torch.device("cpu"))
-    trainer = Trainer(model, PixelPool(scene.train_views, [1.0] * 6, model.device), cfg, scene.background_rgb)
-    assert [round(trainer.gradient_sigma(it), 3) for it in (0, 10, 12, 15, 19)] == [1.0, 1.0, 0.8, 0.5, 0.1]
-    assert trainer.gradient_kernel(0) is trainer.smooth_kernel and len(trainer.gradient_kernel(12)) == 5
-    assert trainer.gradient_kernel(19) is None
-    for it in (0, 19):  # blurred, the step reaches grid points no sample read; faded out, only the ones read
-        assert moved_rows_within_read(trainer, it) == (it == 19)
-    trainer.cfg = dataclasses.replace(cfg, grad_smooth_support="read")  # blurred, but kept to the points read
-    assert moved_rows_within_read(trainer, 1)
-
-
-def moved_rows_within_read(trainer, it: int) -> bool:
-    """Whether a training step moves only SDF grid points that its samples read (and moves some)."""
-    before = trainer.model.sdf.clone()
-    trainer.step(it)
-    moved = set((trainer.model.sdf != before)[:, 0].nonzero()[:, 0].tolist())
-    assert moved
-    return moved <= set(trainer.gather.sdf_rows.tolist())
-
-
 def test_sdf_warmup_holds_the_sdf_while_the_colour_learns(scene_dir):
     from stages.sdf.coarse import initial_model
     from stages.sdf.rays import PixelPool

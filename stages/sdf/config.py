@@ -10,7 +10,6 @@ RgbLoss = Literal["mse", "l1"]
 TVRegion = Literal["touched", "band"]
 GradientMode = Literal["central", "trilinear"]
 SectionMode = Literal["extrapolated", "sampled"]
-BlurSupport = Literal["spread", "read"]
 AnchorPoints = Literal["sparse", "stereo"]
 SDFInit = Literal["auto", "sphere", "visual_hull", "ground_truth"]
 
@@ -49,8 +48,6 @@ class SDFTrainConfig:
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
     grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
-    grad_smooth_support: BlurSupport = "spread"  # where the blurred gradient acts: spread (every grid point it reaches) | read (only the points the batch read)
-    grad_smooth_fade_frac: float = 0.0  # over this last fraction of the run the gradient's blur shrinks linearly to none (the blur shifts a converged surface outwards; smooth_render keeps its blur)
     smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

@@ -30,7 +30,6 @@ from stages.sdf.rays import PixelPool, RayBatch
 from stages.sdf.render import RenderSettings, render_rays, render_sdf
 
 CHECKPOINT = "checkpoint.pt"
-MIN_BLUR_SIGMA = 0.2  # voxels; a narrower Gaussian's side taps are below 4e-6: no blur
 MOVABLE_RING = 2  # voxels around the visual hull whose SDF is trained (samples in its 1-voxel ring read 1 further)
 LOG_FIELDS = [
     "iteration", "loss", "rgb", "mask", "normal", "eikonal", "tv_sdf", "inv_s", "psnr", "samples_per_ray",
@@ -192,20 +191,6 @@ class Trainer:
         """Exponential decay of every learning rate to ``lr_final_ratio`` at the last iteration."""
         return self.cfg.lr_final_ratio ** (it / max(self.cfg.iterations, 1))
 
-    def gradient_sigma(self, it: int) -> float:
-        """Blur (voxels) of the SDF gradient: ``grad_smooth_sigma``, shrinking linearly to 0 over the last
-        ``grad_smooth_fade_frac`` of the run."""
-        fade = self.cfg.grad_smooth_fade_frac * self.cfg.iterations
-        left = (self.cfg.iterations - it) / fade if fade > 0 else 1.0
-        return self.cfg.grad_smooth_sigma * min(1.0, left)
-
-    def gradient_kernel(self, it: int) -> Optional[torch.Tensor]:
-        """The Gaussian taps of this step's gradient blur, None when it is (nearly) off."""
-        sigma = self.gradient_sigma(it)
-        if sigma == self.cfg.grad_smooth_sigma:
-            return self.smooth_kernel
-        return G.gaussian_kernel(sigma, self.model.device) if sigma >= MIN_BLUR_SIGMA else None
-
     def sdf_warmup(self, it: int) -> float:
         """Linear ramp 0 -> 1 of the SDF's learning rate over the first ``sdf_warmup_frac`` of the run."""
         ramp = self.cfg.sdf_warmup_frac * self.cfg.iterations
@@ -273,13 +258,8 @@ class Trainer:
             lr = self.lr_factor(it)
             if self.sdf_gradient is not None:
                 sdf_rows, sdf_grad = self.sdf_gradient(model, it, sdf_rows, sdf_grad)
-            kernel = self.gradient_kernel(it)
-            if kernel is not None:
-                read = sdf_rows
-                sdf_rows, sdf_grad = G.smooth_sparse(model.geom, sdf_rows, sdf_grad, kernel)
-                if cfg.grad_smooth_support == "read":
-                    keep = torch.isin(sdf_rows, read)
-                    sdf_rows, sdf_grad = sdf_rows[keep], sdf_grad[keep]
+            if self.smooth_kernel is not None:
+                sdf_rows, sdf_grad = G.smooth_sparse(model.geom, sdf_rows, sdf_grad, self.smooth_kernel)
             # far outside the visual hull the SDF stays at its positive initial value: the blur and the stencils
             # reach there, but no sample reads it, so a surface grown there would be in the mesh and in no image
             movable = self.movable[sdf_rows]
