@@ -40,7 +40,7 @@ class RenderSettings:
     weight_threshold: float = 1e-4  # samples with a lower weight are skipped
     jitter: bool = False  # random offset of the first sample per ray (training) instead of half a step
     gradient: GradientMode = "central"  # SDF gradient: central differences (56-point stencil) or trilinear (8)
-    section: SectionMode = "sampled"  # SDF at a section's ends: sampled from the grid | extrapolated with the gradient (NeuS)
+    section: SectionMode = "sampled"  # SDF at a section's ends: sampled from the grid | extrapolated (NeuS)
 
 
 @dataclass
@@ -186,7 +186,8 @@ def render_rays(
     else:
         sdf, grad = G.interpolate_sdf_analytic(own, cells, geom.voxel_size)
     if settings.section == "sampled":
-        f_prev, f_next = ((sdf_vals[:, n_own + 8 * e:n_own + 8 * e + 8] * c.weights).sum(-1) for e, c in enumerate(ends))
+        f_prev, f_next = ((sdf_vals[:, n_own + 8 * e : n_own + 8 * e + 8] * c.weights).sum(-1)
+                          for e, c in enumerate(ends))  # fmt: skip
         alpha_kept = section_alpha(f_prev, f_next, model.inv_s)
     else:
         alpha_kept = neus_alpha(sdf, grad, kdirs, settings.step, model.inv_s)
