@@ -94,10 +94,9 @@ def test_sampled_sections_telescope_the_transmittance(section):
     box = torch.as_tensor(G.margin_box(model.geom))
     t0 = (box[1, 0] - 1e-4 * model.geom.voxel_size - o[0, 0]) / d[0, 0]  # the ray enters through the +x face
     ends = o + d * (t0 + step * torch.arange(80, dtype=torch.float64))[:, None]
-    f = G.sample_volume(model.sdf.view(*model.geom.shape), model.geom, ends)
-    f_min = f[: int(torch.argmin(f)) + 1].min()
+    f = G.sample_volume(model.sdf.view(*model.geom.shape), model.geom, ends)  # falls to the centre, then rises
     phi = lambda x: torch.sigmoid(x * model.inv_s) + 1e-5  # noqa: E731
-    expected = 1 - phi(f_min) / phi(f[0])
+    expected = 1 - phi(f.min()) / phi(f[0])
     error = abs(float(out["acc"][0] - expected))
     assert error < 2e-4 if section == "sampled" else error > 2e-3
 
