@@ -186,9 +186,8 @@ def render_rays(
     else:
         sdf, grad = G.interpolate_sdf_analytic(own, cells, geom.voxel_size)
     if settings.section == "sampled":
-        f_prev, f_next = ((sdf_vals[:, n_own + 8 * e : n_own + 8 * e + 8] * c.weights).sum(-1)
-                          for e, c in enumerate(ends))  # fmt: skip
-        alpha_kept = section_alpha(f_prev, f_next, model.inv_s)
+        f_ends = (sdf_vals[:, n_own:].view(-1, 2, 8) * torch.stack([c.weights for c in ends], 1)).sum(-1)  # [M, 2]
+        alpha_kept = section_alpha(f_ends[:, 0], f_ends[:, 1], model.inv_s)
     else:
         alpha_kept = neus_alpha(sdf, grad, kdirs, settings.step, model.inv_s)
     alpha = alpha1.to(sdf.dtype).index_put((kept,), alpha_kept)
