@@ -37,6 +37,7 @@ from stages.scene.model import Scene, View  # noqa: E402
 from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, render_sdf  # noqa: E402
 from stages.sdf import render as R  # noqa: E402
 from stages.sdf import run_coarse_sdf, run_extract_mesh, run_fine_sdf  # noqa: E402
+from stages.sdf.coarse import with_start_sharpness  # noqa: E402
 from stages.sdf.color import ColorModel  # noqa: E402
 from stages.sdf.fine import initial_model as fine_initial_model  # noqa: E402
 from stages.sdf.rays import PixelPool  # noqa: E402
@@ -151,7 +152,7 @@ def measure(kind: str, resolution: int, rays: int, steps: int, work: Path, devic
     """Mean time of ``steps`` training steps from the demo's coarse SDF at mid-schedule sharpness."""
     scene = Scene.load(work / "scene")
     if kind == "coarse":
-        cfg = CoarseSDFConfig(resolution=resolution, batch_rays=rays, iterations=2 * steps)
+        cfg = with_start_sharpness(CoarseSDFConfig(resolution=resolution, batch_rays=rays, iterations=2 * steps), None)
         cfg.inv_s_start = cfg.inv_s_end = (cfg.inv_s_start + cfg.inv_s_end) / 2
         fcfg = FineSDFConfig(resolution_start=resolution, resolution=resolution, upsample_at_frac=())
         model = fine_initial_model(work / "coarse" / "sdf.h5", fcfg, device)  # the demo SDF at this resolution

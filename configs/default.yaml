@@ -74,28 +74,28 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.01           # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
-  lr_feature: 0.1        # Adam learning rate of the feature grid
+  lr_feature: 0.03       # Adam learning rate of the feature grid (calm: few rays a surface voxel per step, ~0.1 on the fine grid at the demo's size and at full size alike)
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   sdf_warmup_frac: 0.0   # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
-  inv_s_start: 5.0       # NeuS inverse standard deviation s at iteration 0
-  inv_s_end: 205.0       # s at the last iteration (linear schedule)
+  inv_s_start: null      # NeuS inverse standard deviation s at iteration 0; null = by the start: 100 from the visual hull or the truth (near the surface: sharp at once), 5 from a sphere
+  inv_s_end: 200.0       # s at the last iteration (linear schedule)
   rgb_loss: mse          # photometric loss: mse | l1
   tv_sdf_weight: 0.1     # weight of the total-variation gradient on the SDF grid (added to touched voxels)
-  tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+  tv_grad_weight: 0.1    # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
   tv_region: touched     # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
   eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
-  diffuse_shortcut: false  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
+  diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
-  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  grad_smooth_sigma: 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
@@ -128,7 +128,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   feature_channels: 12   # channels of the colour feature grid
   lr_sdf: 0.004          # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
   sdf_second_moment: blend  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
-  lr_feature: 0.1        # Adam learning rate of the feature grid
+  lr_feature: 0.03       # Adam learning rate of the feature grid (calm: few rays a surface voxel per step, ~0.1 on the fine grid at the demo's size and at full size alike)
   lr_net: 0.001          # Adam learning rate of the colour MLP(s)
   sdf_warmup_frac: 0.0   # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
   lr_final_ratio: 0.1    # learning rates decay exponentially to this fraction at the last iteration
@@ -136,20 +136,20 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   inv_s_end: 1000.0      # NeuS s at the last iteration (linear schedule)
   rgb_loss: mse          # photometric loss: mse | l1
   tv_sdf_weight: 0.05    # weight of the total-variation gradient on the SDF grid
-  tv_grad_weight: 0.01   # weight of the total variation of the SDF gradient
+  tv_grad_weight: 0.1    # weight of the total variation of the SDF gradient
   tv_region: touched     # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
   tv_feature_weight: 0.0  # weight of the total-variation gradient on the feature grid
   eikonal_weight: 0.1    # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off; bench/quality.py: on)
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
-  diffuse_shortcut: false  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
+  diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
-  grad_smooth_sigma: 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+  grad_smooth_sigma: 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
   band_factor: 12.0      # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)

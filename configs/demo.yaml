@@ -10,12 +10,6 @@ coarse_sdf:
   net_width: 64         # smaller colour MLP
   net_depth: 2          # smaller colour MLP
   hull_resolution: 48   # carving grid for 128 px masks
-  lr_feature: 0.03      # fewer, noisier per-voxel gradients than at full size: a calmer feature grid
-  inv_s_start: 100.0    # starts from the visual hull, already near the surface: sharp from the start
-  inv_s_end: 200.0      # (bench/quality.py: cow 10 views, Chamfer 0.70x the hull vs 0.82x with 50 -> 120, 0.79x with 200 -> 400)
-  tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient (few rays per voxel)
-  grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient: few rays per voxel, Adam random-walks it otherwise
-  diffuse_shortcut: true  # colour grid learns directly (a few hundred iterations are too few for the MLP path)
 mesh:
   resolution: 128       # marching cubes at 128^3 instead of 512^3
 fine_sdf:
@@ -27,11 +21,7 @@ fine_sdf:
   net_width: 64         # smaller colour MLPs
   net_depth: 2          # smaller colour MLPs
   position_freqs: 4     # smaller positional encoding of the geometry colour net
-  lr_feature: 0.03      # calmer feature grid (as coarse_sdf)
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
-  tv_grad_weight: 0.1   # stronger smoothing of the SDF gradient
-  grad_smooth_sigma: 1.5  # wider Gaussian blur of the SDF gradient (as coarse_sdf)
-  diffuse_shortcut: true  # as coarse_sdf (the carried-over feature grid keeps its meaning)
 sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
 gaussians:              # graphdeco's schedule, as fractions of the run, at 600 steps (<= 2.5 min on 2 cores)

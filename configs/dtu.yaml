@@ -13,6 +13,7 @@ coarse_sdf:             # sparse views (bench/results/dtu_coarse.md): colour can
   lr_sdf: 0.005         # ... at its learning rate
   view_dependent: false # one colour per point: 5 views cannot tell view-dependent colour from wrong depth
   smooth_render: true   # Voxurf's smoothed SDF: the photo texture cannot carve voxel-sized grooves
+  grad_smooth_sigma: 0.8  # ... blurred this much (the default 1.5 is tuned for the blurred gradient, not the rendered grid)
   tv_sdf_weight: 3.0    # 30x the default TV, flat where nothing is matched (96^3: 20.06 dB held out vs 19.48 at 1.0)
   point_weight: 0.1     # pin the surface to matched points (Geo-NeuS): the paper's normal priors are not shipped
   free_space_weight: 0.1  # ... and keep the camera-to-point segments empty (1.0 tunnels through the walls)

@@ -16,8 +16,8 @@ coarse_sdf:
   net_depth: 1          # tiny colour MLP
   feature_channels: 4   # tiny feature grid
   hull_resolution: 24   # tiny carving grid
-  inv_s_end: 60.0       # a short schedule
-  diffuse_shortcut: true  # as demo
+  inv_s_start: 5.0      # a short soft schedule ...
+  inv_s_end: 60.0       # ... (the tiny hull is too coarse for a sharp start)
 mesh:
   resolution: 40        # tiny marching-cubes grid
 fine_sdf:
@@ -31,7 +31,6 @@ fine_sdf:
   feature_channels: 4   # tiny feature grid
   inv_s_start: 60.0     # continue from the tiny coarse schedule
   inv_s_end: 120.0      # a short schedule
-  diffuse_shortcut: true  # as demo
 sample_points:
   points_per_view: 200  # a few hundred mesh samples
 gaussians:

@@ -66,7 +66,7 @@ def test_auto_cadence_gives_about_100_log_rows_and_5_checkpoints() -> None:
 
 def test_sdf_trainer_resolves_auto_cadence(tmp_path) -> None:
     scene = Scene.load(write_sphere_scene(tmp_path, n_train=2, n_test=0, resolution=8))
-    cfg = CoarseSDFConfig(iterations=600, resolution=8, hull_resolution=8, net_width=8, net_depth=1)
+    cfg = CoarseSDFConfig(iterations=600, resolution=8, hull_resolution=8, net_width=8, net_depth=1, inv_s_start=5.0)
     model, _ = initial_model(scene, cfg, torch.device("cpu"))
     pool = PixelPool(scene.train_views, [1.0] * 2, torch.device("cpu"))
     auto = Trainer(model, pool, cfg, scene.background_rgb)

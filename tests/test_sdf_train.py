@@ -26,7 +26,8 @@ SMALL = dict(batch_rays=256, net_width=32, net_depth=2, viewdir_freqs=2, feature
 
 
 def coarse_cfg(**kw) -> CoarseSDFConfig:
-    return CoarseSDFConfig(**{**SMALL, "resolution": 32, "hull_resolution": 32, "inv_s_end": 100.0, **kw})
+    return CoarseSDFConfig(**{**SMALL, "resolution": 32, "hull_resolution": 32, "inv_s_start": 5.0, "inv_s_end": 100.0,
+                              **kw})  # fmt: skip
 
 
 def read_log(path):

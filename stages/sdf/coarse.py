@@ -1,7 +1,7 @@
 """CoarseSDF: a dense SDF grid (Voxurf coarse stage) trained from a sphere on the training views."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional, get_args
 
@@ -20,6 +20,11 @@ from stages.sdf.io import read_sdf_h5
 from stages.sdf.model import SDFModel
 from stages.sdf.rays import PixelPool
 from stages.sdf.train import Trainer
+
+# coarse_sdf.inv_s_start = None: NeuS's s at iteration 0 by the start (bench/quality.py: from the hull, 100 -> 200
+# gives cow 0.70x the hull's Chamfer against 0.82x for 50 -> 120; a sphere needs NeuS's soft start)
+NEAR_INV_S = 100.0  # from the visual hull or the ground truth: already near the surface
+SPHERE_INV_S = 5.0  # from a sphere: the density must see through it at first
 
 
 @dataclass
@@ -60,6 +65,14 @@ def mesh_sdf(path: Path, geom: GridGeometry, device: torch.device) -> torch.Tens
     return torch.from_numpy(sdf).to(device).view(*geom.shape)
 
 
+def with_start_sharpness(cfg: CoarseSDFConfig, init_sdf: Optional[Path]) -> CoarseSDFConfig:
+    """``cfg`` with ``inv_s_start = None`` resolved by the start: sharp near the surface, soft from a sphere."""
+    if cfg.inv_s_start is not None:
+        return cfg
+    sphere = cfg.init == "sphere" or (cfg.init == "auto" and (init_sdf is None or not Path(init_sdf).exists()))
+    return replace(cfg, inv_s_start=SPHERE_INV_S if sphere else NEAR_INV_S)
+
+
 def initial_model(
     scene: Scene, cfg: CoarseSDFConfig, device: torch.device, init_sdf: Optional[Path] = None
 ) -> tuple[SDFModel, bool]:
@@ -68,6 +81,7 @@ def initial_model(
 
     Returns the model and whether the hull was carved from masks.
     """
+    cfg = with_start_sharpness(cfg, init_sdf)
     hull = visual_hull(
         scene.train_views, scene.bbox, cfg.hull_resolution, cfg.bbox_padding, cfg.mask_dilation, scene.root / "scene.json"
     )
@@ -140,6 +154,7 @@ def run_coarse_sdf(
     device = device or torch.device("cpu")
     out_dir = Path(out_dir)
     scene = load_train_scene(scene_dir)
+    cfg = with_start_sharpness(cfg, init_sdf)
     model, from_masks = initial_model(scene, cfg, device, init_sdf)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
     anchor = None

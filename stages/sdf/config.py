@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 from stages.sdf.optim import SecondMoment
 
@@ -26,7 +26,7 @@ class SDFTrainConfig:
     feature_channels: int = 12  # channels of the colour feature grid
     lr_sdf: float = 1e-2  # Adam learning rate of the SDF grid (normalised length units; 2x per_entry's 5e-3: blend halves typical steps)
     sdf_second_moment: SecondMoment = "blend"  # Adam's second moment on the SDF grid: per_entry | shared (one RMS: smooth steps) | blend (both: smoother walls, see the README)
-    lr_feature: float = 0.1  # Adam learning rate of the feature grid
+    lr_feature: float = 0.03  # Adam learning rate of the feature grid (calm: few rays a surface voxel per step, ~0.1 on the fine grid at the demo's size and at full size alike)
     lr_net: float = 1e-3  # Adam learning rate of the colour MLP(s)
     sdf_warmup_frac: float = 0.0  # the SDF's learning rate ramps from 0 over this fraction of the run (colour fits first)
     lr_final_ratio: float = 0.1  # learning rates decay exponentially to this fraction at the last iteration
@@ -34,20 +34,20 @@ class SDFTrainConfig:
     inv_s_end: float = 205.0  # s at the last iteration (linear schedule)
     rgb_loss: RgbLoss = "mse"  # photometric loss: mse | l1
     tv_sdf_weight: float = 0.1  # weight of the total-variation gradient on the SDF grid (added to touched voxels)
-    tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
+    tv_grad_weight: float = 0.1  # weight of the total variation of the SDF gradient (bi-Laplacian smoothing)
     tv_region: TVRegion = "touched"  # where the TV terms act: touched (the batch's cell corners) | band (every near-surface point)
     tv_feature_weight: float = 0.0  # weight of the total-variation gradient on the feature grid
     eikonal_weight: float = 0.1  # weight of the eikonal loss (|grad f| - 1)^2 on the samples (Voxurf: off)
     mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)
     normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
     fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
-    diffuse_shortcut: bool = False  # add the first 3 feature channels to the colour logit (DVGO; fast colour)
+    diffuse_shortcut: bool = True  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
-    grad_smooth_sigma: float = 0.8  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render); 0 = off
+    grad_smooth_sigma: float = 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
     smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
     band_factor: float = 12.0  # samples are marched only where |sdf| < band_factor / s + 1.8 voxels (empty-space skip)
@@ -69,6 +69,8 @@ class CoarseSDFConfig(SDFTrainConfig):
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
     init: SDFInit = "auto"  # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist) | ground_truth (the scene's gt_mesh.ply: a diagnostic of what training does to the truth)
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
+    inv_s_start: Optional[float] = None  # NeuS s at iteration 0; None = by the start: 100 from the visual hull or the truth (near the surface: sharp at once), 5 from a sphere
+    inv_s_end: float = 200.0  # s at the last iteration (linear schedule)
     point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
     free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
     anchor_points: AnchorPoints = "sparse"  # anchor points: "sparse" (SfM, SparsePoints) or "stereo" (StereoPoints)
@@ -87,7 +89,6 @@ class FineSDFConfig(SDFTrainConfig):
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
     lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
-    tv_grad_weight: float = 0.01  # weight of the total variation of the SDF gradient
     position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views

@@ -118,6 +118,8 @@ class Trainer:
         sdf_gradient: Optional[SDFGradient] = None,
     ):  # fmt: skip
         self.model, self.pool, self.cfg = model, pool, cfg
+        if cfg.inv_s_start is None:
+            raise ValueError("inv_s_start = None must be resolved by the start first (coarse.with_start_sharpness)")
         if cfg.normal_weight > 0 and not pool.has_normals:
             logger.warning("normal_weight %g but the training views have no normal prior: the normal loss is off "
                            "(scene.simulated_normals makes priors from a GT mesh)", cfg.normal_weight)
