@@ -6,7 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stages.report import load_mesh, preview_cameras, shade_mesh
+from stages.report import load_mesh_or_none, preview_cameras, shade_mesh
 from stages.scene.model import Scene
 
 
@@ -23,7 +23,7 @@ def mesh_strips(scene_root: Path, meshes: list[tuple[str, Path]]) -> list[np.nda
     """One labelled [H, 4W, 3] uint8 strip per mesh (ground truth first when the scene has one), 4 preview directions."""
     scene = Scene.load(scene_root)
     rows = ([("ground truth", scene.gt_mesh)] if scene.gt_mesh is not None else []) + meshes
-    loaded = [(label, load_mesh(path)) for label, path in rows]
+    loaded = [(label, load_mesh_or_none(path)) for label, path in rows]
     loaded = [(label, m) for label, m in loaded if m is not None]
     if not loaded:
         return []

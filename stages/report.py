@@ -27,7 +27,8 @@ import open3d as o3d
 import trimesh
 
 from stages import logger
-from stages.common import ProgressFn, no_progress, write_image
+from stages.common import InputError, ProgressFn, no_progress, write_image
+from stages.meshfile import load_mesh
 from stages.poses import average_up, look_at
 from stages.report_viewer import write_viewer
 from stages.scene.model import Scene, View
@@ -383,16 +384,15 @@ def shade_mesh(mesh: trimesh.Trimesh, cameras: list[View]) -> list[np.ndarray]:
     return images
 
 
-def load_mesh(path: Optional[Path]) -> Optional[trimesh.Trimesh]:
-    """A triangle mesh, or None when the path is None or the file is missing, unreadable or empty."""
+def load_mesh_or_none(path: Optional[Path]) -> Optional[trimesh.Trimesh]:
+    """A triangle mesh, or None when the path is None or the file is missing, unreadable or empty (a warning)."""
     if path is None or not Path(path).is_file():
         return None
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types on bad files
-        logger.warning("report: cannot read mesh %s (%s)", path, e)
+        return load_mesh(path)
+    except InputError as e:
+        logger.warning("report: %s", e)
         return None
-    return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
 
 
 # -- page sections -------------------------------------------------------------------------------------------------
@@ -490,7 +490,7 @@ def load_meshes(scene: Scene, entries: list[ReportEntry], missing: list[str], ro
     candidates += [(e.label, f"e{i}", e.mesh, e.sdf) for i, e in enumerate(entries) if e.mesh is not None]
     meshes = []
     for label, tag, path, sdf in candidates:
-        mesh = load_mesh(path)
+        mesh = load_mesh_or_none(path)
         if mesh is None:
             missing.append(f"{label}: mesh {shown(path, root)}")
         else:

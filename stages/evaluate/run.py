@@ -18,13 +18,13 @@ from typing import Optional
 
 import numpy as np
 import torch
-import trimesh
 
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress, track
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.image_metrics import image_metrics, load_render, lpips_metric
 from stages.evaluate.mesh_metrics import mesh_metrics
+from stages.meshfile import load_mesh
 from stages.scene.model import Scene
 
 
@@ -44,16 +44,6 @@ class EvaluateResult:
     ssim: Optional[float] = None  # mean SSIM over held-out views
     lpips: Optional[float] = None  # mean LPIPS (only when the lpips package is available)
     n_views: int = 0  # held-out views evaluated
-
-
-def load_mesh(path: Path) -> trimesh.Trimesh:
-    """A triangle mesh from PLY/OBJ/...; a multi-part file is concatenated. Raises InputError when empty."""
-    if not Path(path).is_file():
-        raise InputError(path, "missing mesh")
-    mesh = trimesh.load(path, force="mesh", process=False)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise InputError(path, "empty mesh (no triangles)")
-    return mesh
 
 
 def evaluate_mesh(scene: Scene, mesh_path: Path, cfg: EvaluateConfig) -> Optional[dict]:

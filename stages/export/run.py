@@ -20,6 +20,7 @@ from stages.export.mesh import MESH_FORMATS, MeshFormat, decimate, vertex_colors
 from stages.export.splat import write_splat
 from stages.export.world import gaussians_to_world, mesh_to_world, write_transform_json
 from stages.gaussians.ply import read_ply, write_ply
+from stages.meshfile import load_mesh
 from stages.scene.model import Scene
 from stages.sdf.model import load_model
 
@@ -52,13 +53,6 @@ class ExportResult:
     n_faces: int = 0  # exported mesh faces
     n_gaussians: int = 0  # exported Gaussians
     scale: float = 1.0  # world length of one normalised unit
-
-
-def load_mesh(path: Path) -> trimesh.Trimesh:
-    """A stage's mesh.ply as it is (no merging or reordering)."""
-    if not Path(path).exists():
-        raise InputError(path, "mesh missing")
-    return trimesh.load(path, force="mesh", process=False)
 
 
 def write_results(inputs: ExportInputs, out_dir: Path) -> list[Path]:

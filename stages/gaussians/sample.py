@@ -17,6 +17,7 @@ import trimesh
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress, track
 from stages.gaussians.config import SamplePointsConfig
+from stages.meshfile import load_mesh
 from stages.scene.model import Scene, View
 from stages.sparse import load_points
 
@@ -33,20 +34,6 @@ class SamplePointsResult:
     n_random_points: int  # random points in the bbox (fallback when init=colmap has no sparse points)
     fallback: Optional[str]  # why random points were used, else None
     n_views: int  # training views ray-cast
-
-
-def load_mesh(path: Path) -> trimesh.Trimesh:
-    """A triangle mesh from ``path``; raises InputError if it is missing or has no faces."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "mesh does not exist")
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types on corrupt files
-        raise InputError(path, f"unreadable mesh: {exc}") from exc
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise InputError(path, "mesh has no faces")
-    return mesh
 
 
 def raycasting_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
