@@ -12,7 +12,7 @@ import trimesh
 from stages.common import InputError
 from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, MeshConfig
-from stages.sdf.coarse import initial_model
+from stages.sdf.coarse import initial_model, with_start_sharpness
 from stages.sdf.grid import sample_volume
 from stages.sdf.io import read_sdf_h5
 from stages.sdf.synthetic import write_sphere_scene
@@ -125,3 +125,17 @@ def test_coarse_sdf_starts_from_the_ground_truth_mesh(sphere_dir, tmp_path):
     band = model.hull & (exact.abs() < 2 * model.geom.voxel_size)  # the near-surface band the hull keeps
     assert band.sum() > 100
     assert (model.sdf[band, 0].double() - exact[band]).abs().max() < 0.02 * RADIUS  # the icosphere's facets
+
+
+def test_coarse_start_sharpness_follows_the_start(tmp_path):
+    """inv_s_start = None: sharp (100) from the hull or the truth, NeuS's soft 5 from a sphere; a set value stays."""
+    hull = tmp_path / "sdf.h5"
+    hull.write_bytes(b"")
+    cfg = CoarseSDFConfig()
+    assert cfg.inv_s_start is None
+    assert with_start_sharpness(cfg, hull).inv_s_start == 100.0
+    assert with_start_sharpness(cfg, None).inv_s_start == 5.0  # auto without a hull: the sphere
+    assert with_start_sharpness(cfg, tmp_path / "missing.h5").inv_s_start == 5.0
+    assert with_start_sharpness(dataclasses.replace(cfg, init="sphere"), hull).inv_s_start == 5.0
+    assert with_start_sharpness(dataclasses.replace(cfg, init="ground_truth"), None).inv_s_start == 100.0
+    assert with_start_sharpness(dataclasses.replace(cfg, inv_s_start=42.0), None).inv_s_start == 42.0
