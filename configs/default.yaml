@@ -118,6 +118,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
 mesh:                   # ExtractMesh: marching cubes + largest-component cleaning (stages/sdf/config.py MeshConfig)
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)
+  smooth_sigma: 1.0      # Gaussian blur (voxels of the SDF's own grid) of the SDF before marching cubes: damps the voxel-scale bumps the per-voxel optimisation leaves (see the README); 0 = the raw grid's zero level
   chunk: 4194304         # points per chunk of the trilinear resampling
 fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extra views (stages/sdf/config.py FineSDFConfig)
   iterations: 20000      # training iterations

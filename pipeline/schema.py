@@ -36,6 +36,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.feature_channels": (1, None),
     "*.*_freqs": (0, None),
     "*.fg_ratio": (0, 1),
+    "*.*sigma": (0, None),  # blur widths in voxels (0 = off)
     "*.lr_final_ratio": (0, 1),
     "*.bbox_padding": (0, None),
     "*.mask_dilation": (0, None),

@@ -67,3 +67,33 @@ def test_empty_level_set_raises(tmp_path):
 def test_missing_sdf_file_raises(tmp_path):
     with pytest.raises(InputError, match="missing"):
         read_sdf_h5(tmp_path / "nope.h5")
+
+
+def test_smoothing_keeps_a_plane_and_damps_voxel_scale_bumps(tmp_path):
+    """mesh.smooth_sigma: a linear SDF (an oblique wall) keeps its zero level exactly; a sphere with bumps a few
+    voxels across comes out with a fraction of their radial scatter and the same mean radius."""
+    geom = GridGeometry.from_bbox(np.array([[-1.0] * 3, [1.0] * 3]), 40)
+    pts = geom.points().view(-1, 3).double()
+    normal = torch.tensor([0.3, -0.5, 0.81], dtype=torch.float64)
+    normal = normal / normal.norm()
+    plane = (pts @ normal - 0.1).view(geom.shape).float()
+    r = (pts - torch.from_numpy(CENTRE)).norm(dim=1)
+    bumps = 0.4 * geom.voxel_size * torch.sin(pts * (2 * np.pi / (3 * geom.voxel_size))).prod(dim=1)
+    bumpy = (r - RADIUS + bumps).view(geom.shape).float()
+    scatter = {}
+    for name, sdf in (("plane", plane), ("bumpy", bumpy)):
+        path = tmp_path / f"{name}.h5"
+        write_sdf_h5(path, SDFVolume(geom, sdf.numpy()), "test", {})
+        for sigma in (0.0, 1.0):
+            out = tmp_path / f"{name}_{sigma}"
+            out.mkdir()
+            run_extract_mesh(path, MeshConfig(resolution=40, smooth_sigma=sigma), out)
+            v = trimesh.load(out / "mesh.ply").vertices
+            if name == "plane":
+                inner = np.abs(v).max(axis=1) < 0.8  # away from the box, where the volume is closed
+                assert np.abs(v[inner] @ normal.numpy() - 0.1).max() < 1e-4
+            else:
+                radius = np.linalg.norm(v - CENTRE, axis=1)
+                scatter[sigma] = radius.std()
+                assert abs(radius.mean() - RADIUS) < 0.2 * geom.voxel_size
+    assert scatter[1.0] < 0.1 * scatter[0.0]

@@ -102,4 +102,5 @@ class MeshConfig:
 
     resolution: int = 512  # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
     clean: bool = True  # keep only the largest connected component (by face count)
+    smooth_sigma: float = 1.0  # Gaussian blur (voxels of the SDF's own grid) of the SDF before marching cubes: damps the voxel-scale bumps the per-voxel optimisation leaves (see the README); 0 = the raw grid's zero level
     chunk: int = 4194304  # points per chunk of the trilinear resampling

@@ -12,7 +12,7 @@ from skimage import measure
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.sdf.config import MeshConfig
-from stages.sdf.grid import GridGeometry, resample
+from stages.sdf.grid import GridGeometry, blur_dense, gaussian_kernel, resample
 from stages.sdf.io import SDFVolume, read_sdf_h5
 
 
@@ -31,14 +31,21 @@ class MeshResult:
     area: float  # surface area of mesh.ply (normalised units)
 
 
-def marching_cubes(vol: SDFVolume, dst: GridGeometry, chunk: int, source: Path) -> trimesh.Trimesh:
-    """Zero level set of the SDF, resampled trilinearly onto the grid ``dst``, in world coordinates.
+def marching_cubes(
+    vol: SDFVolume, dst: GridGeometry, chunk: int, source: Path, smooth_sigma: float = 0.0
+) -> trimesh.Trimesh:
+    """Zero level set of the SDF, blurred by ``smooth_sigma`` voxels of its own grid (0: as it is) and resampled
+    trilinearly onto the grid ``dst``, in world coordinates.
 
     Points outside the visual hull are held positive and the volume is closed by a positive border, so the surface
     is closed. Faces are oriented outward (towards positive SDF).
     """
+    hull = torch.from_numpy(vol.hull)
     sdf = torch.from_numpy(vol.sdf)
-    sdf = torch.where(torch.from_numpy(vol.hull), sdf, sdf.clamp(min=vol.geom.voxel_size))
+    sdf = torch.where(hull, sdf, sdf.clamp(min=vol.geom.voxel_size))
+    if smooth_sigma > 0:  # a linear field (a flat wall) is kept; voxel-scale undulations are damped
+        sdf = blur_dense(sdf.reshape(-1, 1), vol.geom, gaussian_kernel(smooth_sigma)).view(sdf.shape).to(sdf.dtype)
+        sdf = torch.where(hull, sdf, sdf.clamp(min=vol.geom.voxel_size))
     fine = resample(sdf, vol.geom, dst, chunk).numpy()
     fine = np.pad(fine, 1, constant_values=max(dst.voxel_size, float(np.abs(fine).max())))
     if not (fine.min() < 0 < fine.max()):
@@ -82,7 +89,7 @@ def run_extract_mesh(
     vol = read_sdf_h5(sdf_h5)
     progress(0.0, "marching cubes")
     geom = GridGeometry.from_bbox(vol.geom.bbox, cfg.resolution)
-    raw = marching_cubes(vol, geom, cfg.chunk, Path(sdf_h5))
+    raw = marching_cubes(vol, geom, cfg.chunk, Path(sdf_h5), cfg.smooth_sigma)
     raw.export(out_dir / "mesh_raw.ply")
     progress(0.7, "cleaning mesh")
     cleaned, n_components = largest_component(raw)
