@@ -10,7 +10,7 @@ coarse_sdf:
   net_width: 64         # smaller colour MLP
   net_depth: 2          # smaller colour MLP
   hull_resolution: 48   # carving grid for 128 px masks
-  lr_sdf: 0.02          # 2x: 600 steps must carry the surface in from the hull (bench/quality.py 10 views: mean 0.60x the hull vs 0.63x)
+  lr_sdf: 0.02          # 2x: 600 steps must carry the surface in from the hull (bench/quality.py, 10 views: SDF-only 0.61x the hull vs 0.64x)
 mesh:
   resolution: 128       # marching cubes at 128^3 instead of 512^3
 fine_sdf:
