@@ -10,7 +10,7 @@ coarse_sdf:
   net_width: 64         # smaller colour MLP
   net_depth: 2          # smaller colour MLP
   hull_resolution: 48   # carving grid for 128 px masks
-  lr_sdf: 0.02          # 2x: 600 steps must carry the surface in from the hull (bench/quality.py, 10 views: SDF-only 0.61x the hull vs 0.64x)
+  lr_sdf: 0.02          # 2x: 600 steps must carry the surface in from the hull (bench/quality.py, 10 views: SDF-only 0.595x the hull vs 0.638x; the fine stage at 2x too: 0.609x)
 mesh:
   resolution: 128       # marching cubes at 128^3 instead of 512^3
 fine_sdf:
@@ -22,7 +22,6 @@ fine_sdf:
   net_width: 64         # smaller colour MLPs
   net_depth: 2          # smaller colour MLPs
   position_freqs: 4     # smaller positional encoding of the geometry colour net
-  lr_sdf: 0.008         # 2x, as coarse_sdf
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
 sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
