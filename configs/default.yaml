@@ -89,6 +89,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  pixel_jitter: false    # training rays through a random point of their pixel (its box filter) instead of the centre
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
@@ -104,6 +105,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   checkpoint_every: 0    # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
   render_test: true      # render the scene's test views into renders/test/ at the end
   render_chunk: 4096     # rays per chunk when rendering full images
+  render_supersample: 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
   seed: 0                # random seed (ray batches, jitter, network init)
   resolution: 96         # grid resolution: cube root of the number of voxels inside the bounding box
   hull_resolution: 64    # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
@@ -144,6 +146,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   mask_weight: 0.1       # weight of the BCE between rendered opacity and the mask (views with masks only)
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
+  pixel_jitter: false    # training rays through a random point of their pixel (its box filter) instead of the centre
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
@@ -159,6 +162,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   checkpoint_every: 0    # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
   render_test: true      # render the scene's test views into renders/test/ at the end
   render_chunk: 4096     # rays per chunk when rendering full images
+  render_supersample: 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
   seed: 0                # random seed (ray batches, jitter, network init)
   resolution_start: 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
   resolution: 256        # final grid resolution after progressive upsampling

@@ -25,6 +25,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.batch_rays": (1, None),
     "*.anchor_batch": (1, None),
     "*.*chunk": (1, None),
+    "*.render_supersample": (1, 8),
     "*.*_every": (1, None),
     "*.log_every": (0, None),  # 0 = auto
     "*.checkpoint_every": (0, None),  # 0 = auto

@@ -122,6 +122,29 @@ def test_sphere_depth_matches_ray_sphere_hit():
     assert np.allclose(out["normal_cam"], out["normal"] @ view.c2w[:3, :3], atol=1e-5)
 
 
+def test_supersampled_render_averages_the_sub_pixel_rays_and_covers_the_silhouette():
+    centre, radius = np.zeros(3), 0.5
+    model = sphere_model(64, radius, centre, inv_s=2000.0)
+    w, f = 16, 3
+    K = np.array([[14.0, 0, w / 2], [0, 14.0, w / 2], [0, 0, 1]])
+    view = View("v", K, look_at(np.array([2.2, 1.0, 0.8]), np.zeros(3)), w, w, image=None)  # type: ignore[arg-type]
+    out = render_sdf(model, view, np.ones(3), supersample=f)
+    big = View("v", np.diag([f, f, 1.0]) @ K, view.c2w, w * f, w * f, image=None)  # type: ignore[arg-type]
+    ref = render_sdf(model, big, np.ones(3))
+    assert np.allclose(out["rgb"], ref["rgb"].reshape(w, f, w, f, 3).mean((1, 3)), atol=1e-6)
+    assert np.allclose(out["acc"], ref["acc"].reshape(w, f, w, f).mean((1, 3)), atol=1e-6)
+    # the opacity of an edge pixel is the covered fraction: their sum is the silhouette's area, sampled f^2 finer
+    o, d = big.rays()
+    covered = np.isfinite(ray_sphere(o.astype(np.float64), d.astype(np.float64), centre, radius))
+    assert abs(out["acc"].sum() - covered.sum() / f**2) < 0.5
+    edge = (out["acc"] > 0.05) & (out["acc"] < 0.95)
+    assert edge.sum() > 10  # fractional opacities where one ray through the centre gives 0 or 1
+    one = render_sdf(model, view, np.ones(3))
+    assert ((one["acc"] > 0.05) & (one["acc"] < 0.95)).sum() < edge.sum() / 3
+    with pytest.raises(ValueError, match="supersample"):
+        render_sdf(model, view, supersample=0)
+
+
 def test_tv_gradient_matches_autograd():
     geom = G.GridGeometry((0.0, 0.0, 0.0), 0.1, (9, 8, 10))
     v = torch.randn(geom.n_points, 1, dtype=torch.float64, requires_grad=True)

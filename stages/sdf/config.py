@@ -41,6 +41,7 @@ class SDFTrainConfig:
     mask_weight: float = 0.1  # weight of the BCE between rendered opacity and the mask (views with masks only)
     normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
     fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
+    pixel_jitter: bool = False  # training rays through a random point of their pixel (its box filter) instead of the centre
     diffuse_shortcut: bool = True  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
@@ -56,6 +57,7 @@ class SDFTrainConfig:
     checkpoint_every: int = 0  # iterations between checkpoints, to resume from (0 = auto: ~5 per run)
     render_test: bool = True  # render the scene's test views into renders/test/ at the end
     render_chunk: int = 4096  # rays per chunk when rendering full images
+    render_supersample: int = 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
     seed: int = 0  # random seed (ray batches, jitter, network init)
 
 

@@ -84,29 +84,35 @@ class PixelPool:
     def __len__(self) -> int:
         return len(self.rgb)
 
-    def rays(self, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N]."""
+    def rays(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N], through the pixel centres or through
+        ``offset`` [N, 2] (in [0, 1), from the pixel's corner)."""
         vid = self.view_id[pix]
         local = pix - self.start[vid]
         w = self.width[vid]
-        uv1 = torch.stack([(local % w).float() + 0.5, (local // w).float() + 0.5, torch.ones_like(local).float()], -1)
+        off = torch.full((len(pix), 2), 0.5, device=pix.device) if offset is None else offset
+        uv1 = torch.stack([(local % w).float() + off[:, 0], (local // w).float() + off[:, 1],
+                           torch.ones_like(local).float()], -1)  # fmt: skip
         d_cam = (self.K_inv[vid] @ uv1[:, :, None])[:, :, 0]
         c2w = self.c2w[vid]
         d = (c2w[:, :3, :3] @ d_cam[:, :, None])[:, :, 0]
         return c2w[:, :3, 3], d / d.norm(dim=-1, keepdim=True)
 
-    def batch(self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None) -> RayBatch:
-        """``n`` random rays; ``fg_ratio`` of them from mask foreground pixels when masks exist."""
+    def batch(
+        self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None, jitter: bool = False
+    ) -> RayBatch:
+        """``n`` random rays; ``fg_ratio`` of them from mask foreground pixels when masks exist; with ``jitter``
+        through a uniform random point of each pixel instead of its centre."""
         n_fg = int(round(n * fg_ratio)) if len(self.foreground) else 0
         g = dict(device=self.device, generator=generator)
         pix = torch.randint(len(self), (n - n_fg,), **g)
         if n_fg:
             pix = torch.cat([self.foreground[torch.randint(len(self.foreground), (n_fg,), **g)], pix])
-        return self.take(pix)
+        return self.take(pix, torch.rand(n, 2, **g) if jitter else None)
 
-    def take(self, pix: torch.Tensor) -> RayBatch:
-        """The rays of flat pixel indices [N]."""
-        o, d = self.rays(pix)
+    def take(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> RayBatch:
+        """The rays of flat pixel indices [N] (through ``offset`` [N, 2] in the pixel, default its centre)."""
+        o, d = self.rays(pix, offset)
         vid = self.view_id[pix]
         return RayBatch(
             origins=o,

@@ -15,7 +15,7 @@ trilinear values, the sections then overlap or leave gaps, and training drifts (
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Literal, Optional
 
 import numpy as np
@@ -220,6 +220,7 @@ def render_sdf(
     chunk: int = 4096,
     gradient: GradientMode = "central",
     section: SectionMode = "sampled",
+    supersample: int = 1,
 ) -> dict[str, np.ndarray]:
     """Render a whole view (any camera) from a trained model.
 
@@ -233,14 +234,22 @@ def render_sdf(
         chunk: rays per chunk.
         gradient: SDF gradient used for the normals and the opacity (as in training).
         section: how the opacity finds the SDF at a section's ends (as in training).
+        supersample: rays per pixel side, on a regular sub-pixel grid, averaged per pixel (the box filter an
+            anti-aliased render or a camera's pixel integrates; 1 = one ray through the pixel centre).
 
     Returns:
         ``rgb`` [H, W, 3] in [0, 1], ``acc`` [H, W], ``depth`` [H, W] camera z-depth (0 where empty),
         ``normal`` [H, W, 3] unit world-space normals, ``normal_cam`` [H, W, 3] the same in the camera frame
         (OpenCV, like ``View.load_normal``); zero where nothing was hit.
     """
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, not {supersample}")
+    h, w, f = view.height, view.width, supersample
+    # the same camera at f times the resolution: its pixel centres are the sub-pixel grid of ``view``'s pixels
+    fine_view = view if f == 1 else replace(view, K=np.diag([f, f, 1.0]) @ np.asarray(view.K), width=w * f,
+                                            height=h * f)  # fmt: skip
     device = model.device
-    o, d = (torch.from_numpy(a).to(device).view(-1, 3) for a in view.rays())
+    o, d = (torch.from_numpy(a).to(device).view(-1, 3) for a in fine_view.rays())
     bg = torch.zeros(3) if background is None else torch.as_tensor(np.asarray(background), dtype=torch.float32)
     settings = RenderSettings(
         step_ratio * model.geom.voxel_size, bg.to(device), weight_threshold, False, gradient, section
@@ -254,12 +263,19 @@ def render_sdf(
     rot = torch.as_tensor(view.c2w[:3, :3], dtype=torch.float32, device=device)
     hit = out["acc"] > 1e-3
     z = out["depth"] * (d @ rot[:, 2])  # distance along the ray -> camera z
-    normal = out["normal"] / out["normal"].norm(dim=-1, keepdim=True).clamp(min=1e-8)
-    h, w = view.height, view.width
+    z = torch.where(hit, z, torch.zeros_like(z))
+
+    def pixels(x: torch.Tensor) -> torch.Tensor:  # [H f * W f, C] -> [H, W, C]: the mean of each pixel's f x f rays
+        return x.view(h, f, w, f, -1).mean((1, 3))
+
+    hits = pixels(hit.float()[:, None])  # [H, W, 1] fraction of a pixel's rays that hit
+    depth = pixels(z[:, None]) / hits.clamp(min=1 / f**2)  # the mean depth of the rays that hit
+    normal = pixels(out["normal"])
+    normal = normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-8)
     return {
-        "rgb": out["rgb"].clamp(0, 1).view(h, w, 3).cpu().numpy(),
-        "acc": out["acc"].view(h, w).cpu().numpy(),
-        "depth": torch.where(hit, z, torch.zeros_like(z)).view(h, w).cpu().numpy(),
-        "normal": normal.view(h, w, 3).cpu().numpy(),
-        "normal_cam": (normal @ rot).view(h, w, 3).cpu().numpy(),
+        "rgb": pixels(out["rgb"]).clamp(0, 1).cpu().numpy(),
+        "acc": pixels(out["acc"][:, None])[..., 0].cpu().numpy(),
+        "depth": depth[..., 0].cpu().numpy(),
+        "normal": normal.cpu().numpy(),
+        "normal_cam": (normal @ rot).cpu().numpy(),
     }

@@ -205,7 +205,7 @@ class Trainer:
         if self.occupancy is None or it % cfg.occupancy_every == 0:
             self.occupancy = model.occupancy(cfg.band_factor)
             self.band = None
-        batch = self.pool.batch(cfg.batch_rays, cfg.fg_ratio, self.generator)
+        batch = self.pool.batch(cfg.batch_rays, cfg.fg_ratio, self.generator, cfg.pixel_jitter)
         settings = RenderSettings(
             cfg.step_ratio * model.geom.voxel_size, self.background, cfg.weight_threshold, True, cfg.gradient,
             cfg.section,
@@ -411,7 +411,7 @@ def render_test_views(
     for v in track(views, len(views), "render test views"):
         out = render_sdf(
             model, v, background.cpu().numpy(), cfg.step_ratio, cfg.band_factor, cfg.weight_threshold,
-            cfg.render_chunk, cfg.gradient, cfg.section,
+            cfg.render_chunk, cfg.gradient, cfg.section, cfg.render_supersample,
         )  # fmt: skip
         rgb = out["rgb"]
         write_image(folder / f"{v.name}.png", cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
