@@ -191,6 +191,7 @@ gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gau
   scaling_lr: 5.0e-3    # learning rate of the log scales
   rotation_lr: 1.0e-3   # learning rate of the raw quaternions
   lambda_dssim: 0.2     # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
+  flatten_weight: 0.0   # > 0: add this x mean of the smallest scales / extent (NeuSG L_scale) to the loss: flat Gaussians
   densify_from_frac: 0.0714286  # densification starts after this fraction of the run (7k: step 500)
   densify_until_frac: 0.5  # ... and stops at this fraction of the run (7k: step 3500)
   densify_every_frac: 0.0142857  # densify / prune period, a fraction of the run (7k: every 100 steps)

@@ -1,5 +1,6 @@
 """3DGS training on a tiny synthetic scene (coloured Gaussians rendered as ground truth): the loss goes down,
 densification adds Gaussians (clone/split/prune/reset semantics), checkpoints resume exactly, regulariser hook."""
+import functools
 from pathlib import Path
 
 import cv2
@@ -184,6 +185,23 @@ def test_regularizer_hook(scene):
     stats = [trainer.step() for _ in range(5)]
     assert calls == [1, 2, 3, 4, 5] and stats[0]["reg"] > 0
     assert trainer.model.means.detach().norm(dim=-1).mean() < start
+
+
+def test_flatten_weight_thins_the_smallest_axis_only(scene):
+    """``flatten_weight`` adds NeuSG's L_scale to the loss: the Gaussians' smallest scales end up far smaller than
+    without it, relative to their other two scales."""
+    s = Scene.load(scene)
+    pts = np.random.default_rng(2).uniform(-0.5, 0.5, (10, 3))
+    flatness = {}
+    cfg = functools.partial(tiny_cfg, scaling_lr=0.1, densify_from_frac=0.9)  # Adam moves log-scales <= 0.1 a step
+    for w in (0.0, 100.0):
+        model = GaussianModel.from_points(pts, np.full((10, 3), 0.5), sh_degree=0)
+        trainer = GaussianTrainer(model, s.train_views, s.background_rgb, cfg(flatten_weight=w), torch.device("cpu"))
+        stats = [trainer.step() for _ in range(40)]
+        assert (stats[0]["reg"] > 0) == (w > 0)
+        sorted_scales = trainer.model.scales.detach().sort(dim=-1).values  # [N, 3] ascending
+        flatness[w] = sorted_flatness[:, 0] / sorted_flatness[:, 1:].mean(dim=-1)  # [N] flatness
+    assert flatness[100.0].mean() < 0.5 * flatness[0.0].mean() and flatness[100.0].max() < flatness[0.0].median()
 
 
 @pytest.mark.parametrize("garbage", [b"", bytes(np.random.default_rng(3).integers(0, 256, 4096, dtype=np.uint8))])

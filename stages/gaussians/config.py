@@ -42,6 +42,7 @@ class GaussiansConfig:
     scaling_lr: float = 5e-3  # learning rate of the log scales
     rotation_lr: float = 1e-3  # learning rate of the raw quaternions
     lambda_dssim: float = 0.2  # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
+    flatten_weight: float = 0.0  # > 0: add this x mean_i min_k s_ik / extent (NeuSG's L_scale in scene units) to every step's loss: flat, surfel-like Gaussians (0 = graphdeco's loss)
     densify_from_frac: float = 0.0714286  # densification starts after this fraction of the run (7k: step 500)
     densify_until_frac: float = 0.5  # ... and stops at this fraction of the run (7k: step 3500)
     densify_every_frac: float = 0.0142857  # densify / prune period, a fraction of the run (7k: every 100 steps)

@@ -17,6 +17,11 @@ from stages.gaussians.sh import RGB2SH
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh0", "shN")
 
 
+def flatness_loss(scales: Tensor) -> Tensor:
+    """``mean_i |min_k s_ik|`` of activated scales [N, 3] (NeuSG's ``L_scale``; 0 with the graph kept when N = 0)."""
+    return scales.amin(dim=-1).abs().sum() / max(scales.shape[0], 1)
+
+
 def num_sh_coeffs(degree: int) -> int:
     """Number of SH coefficients per channel for ``degree``: (degree + 1)^2."""
     return (degree + 1) ** 2

@@ -23,7 +23,7 @@ from stages.common import (
 )
 from stages.gaussians.config import GaussiansConfig
 from stages.gaussians.densify import Densifier
-from stages.gaussians.model import GaussianModel
+from stages.gaussians.model import GaussianModel, flatness_loss
 from stages.gaussians.novel import render_gaussians, render_view, resolve_backend, write_rgb
 from stages.gaussians.ply import write_ply
 from stages.scene.model import Scene, View
@@ -199,6 +199,9 @@ class GaussianTrainer:
         s = ssim(out.rgb, gt)
         loss = (1.0 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1.0 - s)
         reg = self.regularizer(self.model, step) if self.regularizer is not None else None
+        if cfg.flatten_weight > 0:
+            flat = cfg.flatten_weight * flatness_loss(self.model.scales) / self.extent
+            reg = flat if reg is None else reg + flat
         if reg is not None:
             loss = loss + reg
         loss.backward()

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from stages.gaussians.model import flatness_loss as scale_loss  # L_scale from the activated scales [N, 3]
 from stages.gaussians.rasterize import quat_to_rotmat
 from stages.sdf.query import SDFFn
 
@@ -27,11 +28,6 @@ def _mean(x: Tensor) -> Tensor:
 def point_loss(sdf: Tensor) -> Tensor:
     """``L_pt`` from the SDF values [N] at the Gaussian centres."""
     return _mean(sdf.abs())
-
-
-def scale_loss(scales: Tensor) -> Tensor:
-    """``L_scale`` from the activated scales [N, 3]."""
-    return _mean(scales.amin(dim=-1).abs())
 
 
 def thin_axis(quats: Tensor, scales: Tensor) -> Tensor:
