@@ -200,7 +200,7 @@ def test_flatten_weight_thins_the_smallest_axis_only(scene):
         stats = [trainer.step() for _ in range(40)]
         assert (stats[0]["reg"] > 0) == (w > 0)
         sorted_scales = trainer.model.scales.detach().sort(dim=-1).values  # [N, 3] ascending
-        flatness[w] = sorted_flatness[:, 0] / sorted_flatness[:, 1:].mean(dim=-1)  # [N] flatness
+        flatness[w] = sorted_scales[:, 0] / sorted_scales[:, 1:].mean(dim=-1)  # [N] flatness
     assert flatness[100.0].mean() < 0.5 * flatness[0.0].mean() and flatness[100.0].max() < flatness[0.0].median()
 
 
