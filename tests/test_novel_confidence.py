@@ -6,7 +6,15 @@ import torch
 import trimesh
 
 from stages.common import InputError
-from stages.gaussians.confidence import alpha_certainty, depth_agreement, mesh_depth, nearest_view_angle
+from stages.gaussians.confidence import (
+    alpha_certainty,
+    depth_agreement,
+    mesh_depth,
+    nearest_view_angle,
+    nearest_views,
+    photo_error,
+    surface_points,
+)
 from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.novel import run_render_novel_views
 from stages.gaussians.ply import write_ply
@@ -54,6 +62,37 @@ def test_nearest_view_angle():
     assert both.max() < 2.0  # the nearest of the training cameras counts
 
 
+def plane_image(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """[H, W, 3] image of the textured plane z = 0 (a smooth colour pattern) seen by ``view``, and its z-depth [H, W]."""
+    origins, dirs = view.rays()
+    t = -origins[..., 2] / dirs[..., 2]  # ray parameter at z = 0
+    p = origins + dirs * t[..., None]
+    rgb = np.stack([0.5 + 0.4 * np.sin(4 * p[..., 0]), 0.5 + 0.4 * np.cos(3 * p[..., 1]),
+                    0.5 + 0.2 * np.sin(2 * (p[..., 0] + p[..., 1]))], -1)  # fmt: skip
+    return rgb.astype(np.float32), t * (dirs @ view.c2w[:3, 2])
+
+
+def test_photo_error_confirms_the_true_surface_only():
+    """Rendered colours at the true depth agree with the training photographs; at a wrong depth they do not; a view
+    that does not see the point (behind it, outside its frame) does not count."""
+    res = 48
+    train = [camera([x, 0.3, 3.0], res) for x in (-0.8, 0.8)]
+    images = [plane_image(v)[0] for v in train]
+    view = camera([0.0, -0.2, 3.0], res)
+    rgb, z = plane_image(view)
+    present = np.ones(z.shape, bool)
+    right = photo_error(rgb, surface_points(view, z), present, train, images)
+    wrong = photo_error(rgb, surface_points(view, 1.15 * z), present, train, images)
+    centre = slice(12, 36)
+    assert np.median(right[centre, centre]) < 0.01 < 0.03 < np.median(wrong[centre, centre])
+    assert np.isinf(photo_error(rgb, surface_points(view, z), ~present, train, images)).all()
+    close = camera([0.0, 0.0, 0.3], res)  # sees a small patch of the plane only
+    seen = np.isfinite(photo_error(rgb, surface_points(view, z), present, [close], [plane_image(close)[0]]))
+    assert 0 < seen.mean() < 0.1
+    near = nearest_views(view, [camera([3.0, 0.0, 0.0]), *train, camera([0.0, 3.0, 0.5])], np.zeros(3), k=2)
+    assert sorted(v.c2w[0, 3] for v in near) == [-0.8, 0.8]
+
+
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     root = tmp_path_factory.mktemp("conf")
@@ -82,6 +121,11 @@ def test_render_novel_views_writes_the_confidence(rendered, tmp_path):
     a = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
                                NovelViewsConfig(backend="reference", confidence_alpha=True), alpha_only)  # fmt: skip
     assert a.mean_confidence > res.mean_confidence  # each further term can only lower it
+    photo = tmp_path / "photo"
+    photo.mkdir()
+    p = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
+                               NovelViewsConfig(backend="reference", confidence_photo=0.05), photo)  # fmt: skip
+    assert 0 < p.mean_confidence < 1 and (photo / "confidence").is_dir()
     with pytest.raises(InputError, match="confidence_depth > 0 needs the cycle's mesh"):
         run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, tmp_path / "x")
     plain = tmp_path / "plain"

@@ -1,13 +1,16 @@
 """Per-pixel confidence of a 3DGS render used as a training view of the fine SDF.
 
-A rendered view is not a photograph: near-transparent edges, surfaces the Gaussians place off the current mesh and
-directions far from every training camera (where 3DGS extrapolates) are less trustworthy. Each term is a weight in
+A rendered view is not a photograph: near-transparent edges, surfaces the Gaussians place off the current mesh,
+directions far from every training camera (where 3DGS extrapolates) and points whose colour the nearest training
+photographs do not confirm (the Gaussians' surface is off the true one there, or hidden from those views) are less
+trustworthy. Each term is a weight in
 [0, 1]; the confidence is their product (``NovelViewsConfig.confidence_*``), FineSDF's per-ray loss weight.
 """
 from __future__ import annotations
 
 from typing import Optional, Sequence
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -17,7 +20,7 @@ from stages.scene.model import View
 
 def enabled(cfg: NovelViewsConfig) -> bool:
     """Whether any confidence term is switched on."""
-    return cfg.confidence_alpha or cfg.confidence_depth > 0 or cfg.confidence_angle_deg > 0
+    return cfg.confidence_alpha or cfg.confidence_depth > 0 or cfg.confidence_angle_deg > 0 or cfg.confidence_photo > 0
 
 
 def alpha_certainty(alpha: np.ndarray) -> np.ndarray:
@@ -42,14 +45,47 @@ def depth_agreement(depth: np.ndarray, present: np.ndarray, mesh_z: np.ndarray, 
     return np.where(present & hit, both, np.where(present | hit, 0.0, 1.0))
 
 
+def surface_points(view: View, depth: np.ndarray) -> np.ndarray:
+    """[H, W, 3] the point at z-depth ``depth`` [H, W] on each pixel's ray (normalised coordinates)."""
+    origins, dirs = view.rays()  # [H, W, 3]
+    cos_z = np.maximum(dirs @ view.c2w[:3, 2], 1e-6)  # z-depth -> distance along the unit ray
+    return origins + dirs * (depth / cos_z)[..., None]
+
+
+def nearest_views(view: View, train: Sequence[View], centre: np.ndarray, k: int) -> list[View]:
+    """The ``k`` training views whose direction from the object centre is closest to ``view``'s."""
+    def direction(v: View) -> np.ndarray:
+        d = v.center - centre
+        return d / max(float(np.linalg.norm(d)), 1e-9)
+
+    cos = [float(direction(view) @ direction(t)) for t in train]
+    return [train[i] for i in np.argsort(cos)[::-1][:k]]
+
+
+def photo_error(rgb: np.ndarray, points: np.ndarray, present: np.ndarray, others: Sequence[View],
+                images: Sequence[np.ndarray]) -> np.ndarray:
+    """[H, W] mean absolute RGB difference between the render ``rgb`` [H, W, 3] and the images [h, w, 3] of ``others``
+    at the projections of ``points`` [H, W, 3] (bilinear), the smallest over the views that see the point inside
+    their frame; inf where none does or the render has no surface (``present`` false)."""
+    best = np.full(present.shape, np.inf)
+    flat = points.reshape(-1, 3)
+    for other, image in zip(others, images):
+        uv, z = other.project(flat)
+        uv = uv.reshape(*present.shape, 2).astype(np.float32) - 0.5  # pixel centres at +0.5 -> cv2's integer centres
+        inside = (z.reshape(present.shape) > 0) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0)
+        inside &= (uv[..., 0] <= other.width - 1) & (uv[..., 1] <= other.height - 1)
+        seen = cv2.remap(image, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        err = np.abs(seen - rgb).mean(-1)
+        best = np.where(inside, np.minimum(best, err), best)
+    return np.where(present, best, np.inf)
+
+
 def nearest_view_angle(view: View, depth: np.ndarray, present: np.ndarray, train: Sequence[View],
                        centre: np.ndarray) -> np.ndarray:
     """[H, W] angle (degrees) at the rendered point between this pixel's ray and the ray from the nearest training
     camera; pixels without a rendered surface use the object centre as their point."""
-    origins, dirs = view.rays()  # [H, W, 3]
-    cos_z = np.maximum(dirs @ view.c2w[:3, 2], 1e-6)  # z-depth -> distance along the unit ray
-    point = np.where(present[..., None], origins + dirs * (depth / cos_z)[..., None], centre)
-    to_this = origins - point
+    point = np.where(present[..., None], surface_points(view, depth), centre)
+    to_this = view.center - point
     to_this /= np.maximum(np.linalg.norm(to_this, axis=-1, keepdims=True), 1e-9)
     best = np.full(depth.shape, -1.0)
     for t in train:
@@ -61,12 +97,14 @@ def nearest_view_angle(view: View, depth: np.ndarray, present: np.ndarray, train
 
 def confidence_map(
     view: View,
+    rgb: np.ndarray,  # [H, W, 3] rendered colour
     alpha: np.ndarray,  # [H, W] rendered opacity
     depth: np.ndarray,  # [H, W] rendered z-depth (0 where alpha ~ 0)
     cfg: NovelViewsConfig,
     train: Sequence[View],
     centre: np.ndarray,  # [3] object centre (normalised coordinates)
     rc: Optional[o3d.t.geometry.RaycastingScene] = None,  # the cycle's mesh, needed when cfg.confidence_depth > 0
+    train_images: Optional[Sequence[np.ndarray]] = None,  # [h, w, 3] images of ``train``, needed by confidence_photo
 ) -> np.ndarray:
     """[H, W] float32 confidence in [0, 1]: the product of the enabled terms (see the module docstring)."""
     present = alpha > cfg.alpha_threshold
@@ -80,4 +118,11 @@ def confidence_map(
     if cfg.confidence_angle_deg > 0:
         theta = nearest_view_angle(view, depth, present, train, centre)
         conf *= np.exp(-0.5 * (theta / cfg.confidence_angle_deg) ** 2)
+    if cfg.confidence_photo > 0:
+        if train_images is None:
+            raise ValueError("confidence_photo needs the training images")
+        picked = nearest_views(view, train, centre, cfg.confidence_photo_views)
+        images = [train_images[list(train).index(v)] for v in picked]
+        err = photo_error(rgb, surface_points(view, depth), present, picked, images)
+        conf *= np.where(present, np.exp(-0.5 * (np.minimum(err, 1e3) / cfg.confidence_photo) ** 2), 1.0)
     return conf.astype(np.float32)

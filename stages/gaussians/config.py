@@ -92,4 +92,6 @@ class NovelViewsConfig:
     confidence_alpha: bool = False  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
     confidence_depth: float = 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units); object in only one of them = 0
     confidence_angle_deg: float = 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle at the rendered point between the ray and the nearest training camera's
+    confidence_photo: float = 0.0  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = mean |RGB| difference between the render and the nearest training photographs at the rendered point (the smallest over them; none sees it: 0)
+    confidence_photo_views: int = 2  # how many training views (nearest in direction from the object centre) confidence_photo compares with
     backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat

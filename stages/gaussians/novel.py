@@ -170,6 +170,7 @@ def run_render_novel_views(
     if cfg.confidence_depth > 0 and mesh is None:
         raise InputError(cameras, "novel_views.confidence_depth > 0 needs the cycle's mesh")
     rc = raycasting_scene(load_mesh(mesh)) if cfg.confidence_depth > 0 else None
+    train_images = [v.load_rgb() for v in source.train_views] if cfg.confidence_photo > 0 else None
     centre = source.bbox.mean(0)
     renders = render_gaussians(gaussians, views, source.background_rgb, device=device, backend=backend)
     out_views, alphas, fractions, confidences = [], [], [], []
@@ -184,7 +185,7 @@ def run_render_novel_views(
             write_gray(mask_path, mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
-            conf = confidence_map(r.view, r.alpha, r.depth, cfg, source.train_views, centre, rc)
+            conf = confidence_map(r.view, r.rgb, r.alpha, r.depth, cfg, source.train_views, centre, rc, train_images)
             conf_path = out_dir / "confidence" / f"{name}.png"
             write_gray(conf_path, conf)
             confidences.append(float(conf.mean()))
