@@ -1,11 +1,16 @@
-"""Reading a triangle mesh file (PLY / OBJ / GLB / ...) as the stages and the report expect it."""
+"""Reading a triangle mesh file (PLY / OBJ / GLB / ...) as the stages and the report expect it, and ray casting it."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import numpy as np
 import trimesh
 
 from stages.common import InputError
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 
 def load_mesh(path: Path) -> trimesh.Trimesh:
@@ -24,3 +29,15 @@ def load_mesh(path: Path) -> trimesh.Trimesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(path, "empty mesh (no triangles)")
     return mesh
+
+
+def raycasting_scene(mesh: trimesh.Trimesh) -> "o3d.t.geometry.RaycastingScene":
+    """An open3d raycasting scene holding ``mesh`` (open3d is imported here: reading a mesh does not need it)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+    )
+    return scene

@@ -23,6 +23,8 @@ def test_each_stage_module_is_read_by_the_stages_that_run_it():
     assert readers("stages.stereo") == {"StereoPoints"}
     assert "stages.sdf.train" not in fp.code_modules(pipeline.ExtractMesh, StageTask)  # the package's __init__ is not
     assert "stages.gaussians.train" in fp.code_modules(pipeline.TrainGaussians, StageTask)
+    assert readers("stages.gaussians.config") >= {"TrainGaussians", "RenderNovelViews"}
+    assert not readers("stages.gaussians.config") & {"VisualHull", "CoarseSDF", "ExtractMesh"}  # 3DGS edits: no SDF rerun
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ from stages.gaussians.confidence import (
 from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.novel import run_render_novel_views
 from stages.gaussians.ply import write_ply
-from stages.gaussians.sample import raycasting_scene
+from stages.meshfile import raycasting_scene
 from stages.poses import ExpandPosesConfig, run_expand_poses
 from stages.scene.demo import look_at
 from stages.scene.model import Scene, View

@@ -18,8 +18,7 @@ from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.model import GaussianModel
 from stages.gaussians.ply import read_ply
 from stages.gaussians.rasterize import RenderOutput, rasterize
-from stages.gaussians.sample import raycasting_scene
-from stages.meshfile import load_mesh
+from stages.meshfile import load_mesh, raycasting_scene
 from stages.poses import read_cameras, write_cameras
 from stages.scene.model import Scene, View
 

@@ -17,7 +17,7 @@ import trimesh
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress, track
 from stages.gaussians.config import SamplePointsConfig
-from stages.meshfile import load_mesh
+from stages.meshfile import load_mesh, raycasting_scene
 from stages.scene.model import Scene, View
 from stages.sparse import load_points
 
@@ -34,16 +34,6 @@ class SamplePointsResult:
     n_random_points: int  # random points in the bbox (fallback when init=colmap has no sparse points)
     fallback: Optional[str]  # why random points were used, else None
     n_views: int  # training views ray-cast
-
-
-def raycasting_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
-    """An open3d raycasting scene holding ``mesh``."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-    )
-    return scene
 
 
 def mesh_depth_points(

@@ -58,8 +58,7 @@ def mesh_sdf(path: Path, geom: GridGeometry, device: torch.device) -> torch.Tens
     """[X, Y, Z] signed distance (negative inside) of the grid points to a closed mesh (open3d, ray-parity sign)."""
     import open3d as o3d
 
-    from stages.gaussians.sample import raycasting_scene
-    from stages.meshfile import load_mesh
+    from stages.meshfile import load_mesh, raycasting_scene
 
     points = geom.points().numpy().reshape(-1, 3)
     sdf = raycasting_scene(load_mesh(path)).compute_signed_distance(o3d.core.Tensor(points)).numpy()
