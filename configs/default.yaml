@@ -108,7 +108,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   render_supersample: 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
   seed: 0                # random seed (ray batches, jitter, network init)
   resolution: 96         # grid resolution: cube root of the number of voxels inside the bounding box
-  hull_resolution: 64    # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
+  hull_resolution: 0     # carving grid of the visual-hull bbox (masks) / frustum check; 0 = 2/3 of resolution, up to a multiple of 8 (64)
   mask_dilation: 2       # pixels by which masks are dilated before carving the visual hull
   bbox_padding: 0.05     # relative padding of the visual-hull bounding box
   init: auto             # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist, else the sphere) | ground_truth (signed distance to the scene's gt_mesh.ply: a diagnostic, bench/quality.py's fine_from_truth)
@@ -148,8 +148,8 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
   pixel_jitter: false    # training rays through a random point of their pixel (its box filter) instead of the centre
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
-  net_width: 128         # hidden width of the colour MLP(s)
-  net_depth: 3           # hidden layers of the colour MLP(s)
+  net_width: null        # hidden width of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_width), so carry_over keeps it
+  net_depth: null        # hidden layers of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_depth)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)

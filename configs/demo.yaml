@@ -9,7 +9,6 @@ coarse_sdf:
   batch_rays: 1024      # instead of 8192
   net_width: 64         # smaller colour MLP
   net_depth: 2          # smaller colour MLP
-  hull_resolution: 48   # carving grid for 128 px masks
   lr_sdf: 0.02          # 2x: 600 steps must carry the surface in from the hull (bench/quality.py, 10 views: SDF-only 0.595x the hull vs 0.638x; the fine stage at 2x too: 0.609x)
 mesh:
   resolution: 128       # marching cubes at 128^3 instead of 512^3
@@ -19,8 +18,6 @@ fine_sdf:
   upsample_at_frac: [0.6]  # one progressive upsampling step, at 300
   iterations: 500       # instead of 20k
   batch_rays: 1024      # instead of 8192
-  net_width: 64         # smaller colour MLPs
-  net_depth: 2          # smaller colour MLPs
   position_freqs: 4     # smaller positional encoding of the geometry colour net
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
 sample_points:

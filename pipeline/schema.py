@@ -20,7 +20,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.iterations": (1, None),
     "*.resolution": (2, None),
     "*.resolution_start": (2, None),
-    "*.hull_resolution": (2, None),
+    "*.hull_resolution": (0, None),  # 0 = from the SDF grid's resolution
     "demo.resolution": (8, None),
     "*.batch_rays": (1, None),
     "*.anchor_batch": (1, None),

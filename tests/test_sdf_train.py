@@ -15,7 +15,7 @@ from stages.scene.model import Scene
 from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, run_coarse_sdf, run_extract_mesh
 from stages.sdf import render_sdf, run_fine_sdf
 from stages.sdf.bbox import visual_hull
-from stages.sdf.fine import continued_config, initial_model as fine_initial_model
+from stages.sdf.fine import color_net_shape, continued_config, initial_model as fine_initial_model
 from stages.sdf import grid as G
 from stages.sdf.grid import GridGeometry, sphere_sdf
 from stages.sdf.io import SDFVolume, read_sdf_h5, write_sdf_h5
@@ -235,6 +235,16 @@ def test_fine_stage_starts_from_the_coarse_colours(scene_dir, tmp_path):
     assert hit.sum() > 50 and np.abs(a["rgb"] - b["rgb"])[hit].mean() < 0.02  # the zero-init geometry net adds 0
     fresh = fine_initial_model(out / "sdf.h5", dataclasses.replace(fcfg, carry_over=False), torch.device("cpu"))
     assert not fresh.features.any()
+    follow = dataclasses.replace(fcfg, net_width=None, net_depth=None)  # the colour nets follow the coarse one's shape
+    assert (fine_initial_model(out / "sdf.h5", follow, torch.device("cpu")).color.hparams["width"], color_net_shape(
+        follow, out / "color.pt")) == (32, (32, 2))
+    assert color_net_shape(follow, tmp_path / "missing.pt") == (128, 3)  # no previous net: the shared default
+    assert color_net_shape(dataclasses.replace(follow, net_depth=0), out / "color.pt") == (32, 0)
+
+
+def test_carving_grid_follows_the_sdf_grid():
+    assert [CoarseSDFConfig(resolution=r).carving_resolution for r in (96, 64, 40)] == [64, 48, 32]
+    assert CoarseSDFConfig(resolution=96, hull_resolution=20).carving_resolution == 20
 
 
 def test_second_cycle_continues_from_the_first_cycles_grid_and_sharpness(scene_dir, tmp_path):

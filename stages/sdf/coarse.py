@@ -84,7 +84,7 @@ def initial_model(
     """
     cfg = with_start_sharpness(cfg, init_sdf)
     hull = visual_hull(
-        scene.train_views, scene.bbox, cfg.hull_resolution, cfg.bbox_padding, cfg.mask_dilation, scene.root / "scene.json"
+        scene.train_views, scene.bbox, cfg.carving_resolution, cfg.bbox_padding, cfg.mask_dilation, scene.root / "scene.json"
     )
     geom = GridGeometry.from_bbox(hull.bbox, cfg.resolution)
     inside = hull.on_grid(geom, device)  # [V]

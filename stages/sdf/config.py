@@ -1,6 +1,7 @@
 """Typed configuration of the SDF stages (CoarseSDF, ExtractMesh, FineSDF); defaults = paper settings at full size."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, Optional
 
@@ -66,7 +67,7 @@ class CoarseSDFConfig(SDFTrainConfig):
     """CoarseSDF: a 96^3 SDF grid from a sphere, 10k iterations (Voxurf coarse stage)."""
 
     resolution: int = 96  # grid resolution: cube root of the number of voxels inside the bounding box
-    hull_resolution: int = 64  # resolution of the visual-hull carving grid (masks) / frustum check (no masks)
+    hull_resolution: int = 0  # resolution of the visual-hull carving grid (masks) / frustum check (no masks); 0 = 2/3 of `resolution`, rounded up to a multiple of 8 (64 at 96^3, 48 at 64^3)
     mask_dilation: int = 2  # pixels by which masks are dilated before carving the visual hull
     bbox_padding: float = 0.05  # relative padding of the visual-hull bounding box
     init: SDFInit = "auto"  # initial SDF: sphere | visual_hull (signed distance to the VisualHull stage's hull) | auto (the hull where masks exist) | ground_truth (the scene's gt_mesh.ply: a diagnostic of what training does to the truth)
@@ -77,6 +78,11 @@ class CoarseSDFConfig(SDFTrainConfig):
     free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
     anchor_points: AnchorPoints = "sparse"  # anchor points: "sparse" (SfM, SparsePoints) or "stereo" (StereoPoints)
     anchor_batch: int = 8192  # anchor points and observations drawn per step
+
+    @property
+    def carving_resolution(self) -> int:
+        """``hull_resolution``, or with 0 two thirds of the SDF grid's, rounded up to a multiple of 8."""
+        return self.hull_resolution or 8 * math.ceil(2 * self.resolution / 3 / 8)
 
 
 @dataclass
@@ -91,6 +97,8 @@ class FineSDFConfig(SDFTrainConfig):
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
     lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
+    net_width: Optional[int] = None  # hidden width of the colour MLPs; None = the previous stage's colour net's (its color.pt; 128 without one), so that carry_over keeps it
+    net_depth: Optional[int] = None  # hidden layers of the colour MLPs; None = the previous stage's colour net's (3 without one)
     position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views

@@ -14,7 +14,7 @@ from stages.common import InputError, ProgressFn, no_progress, steps_of
 from stages.scene.model import Scene, View
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.color import ColorModel
-from stages.sdf.config import FineSDFConfig, MeshConfig
+from stages.sdf.config import FineSDFConfig, MeshConfig, SDFTrainConfig
 from stages.sdf.grid import GridGeometry, resample
 from stages.sdf.io import SDFVolume, read_sdf_h5
 from stages.sdf.mesh import MeshResult, run_extract_mesh
@@ -74,6 +74,15 @@ def continued_config(cfg: FineSDFConfig, init: SDFVolume) -> FineSDFConfig:
                    inv_s_end=max(cfg.inv_s_end, inv_s))  # fmt: skip
 
 
+def color_net_shape(cfg: FineSDFConfig, color_pt: Path) -> tuple[int, int]:
+    """(width, depth) of the fine colour MLPs: the configured ones, or where None the previous stage's colour net's
+    (``color_pt``), or without one the shared default of both SDF stages."""
+    saved = torch.load(color_pt, map_location="cpu", weights_only=True)["hparams"] if Path(color_pt).exists() else {}
+    width = cfg.net_width or saved.get("width", SDFTrainConfig.net_width)
+    depth = cfg.net_depth if cfg.net_depth is not None else saved.get("depth", SDFTrainConfig.net_depth)
+    return int(width), int(depth)
+
+
 def carry_over_color(color: ColorModel, color_pt: Path) -> int:
     """Copy the weights of a previous stage's ``color.pt`` into ``color`` where names and shapes match.
 
@@ -108,8 +117,9 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     sdf = move(vol.sdf)
     hull = move(vol.hull.astype(np.float32))[:, 0] > 0
     torch.manual_seed(cfg.seed)
+    width, depth = color_net_shape(cfg, Path(init_sdf).with_name("color.pt"))
     color = ColorModel(
-        "dual", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs, cfg.position_freqs,
+        "dual", cfg.feature_channels, width, depth, cfg.viewdir_freqs, cfg.position_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)  # fmt: skip
     features = torch.zeros(geom.n_points, cfg.feature_channels, device=device)
