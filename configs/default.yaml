@@ -224,6 +224,7 @@ novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stage
   confidence_angle_deg: 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle to the nearest training camera's ray
   confidence_photo: 0.0  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = |RGB| difference to the nearest training photos at the rendered point
   confidence_photo_views: 2  # training views (nearest in direction) confidence_photo compares with
+  confidence_photo_radius: 1  # best match within this many pixels of the projection (tolerates the renders' ~1 px depth error)
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
 tsdf:                   # GaussianMesh: TSDF fusion of 3DGS depth, the 3DGS-only baseline mesh (stages/tsdf.py)
   voxel_length: 0.002   # TSDF voxel edge, relative to the scene bbox diagonal (2DGS DTU: 0.004 at diag ~2)

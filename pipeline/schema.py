@@ -46,6 +46,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "novel_views.confidence_angle_deg": (0, 180),  # 0 = off
     "novel_views.confidence_photo": (0, None),  # 0 = off
     "novel_views.confidence_photo_views": (1, None),
+    "novel_views.confidence_photo_radius": (0, None),
     "scene.downscale": (1, None),
     "scene.n_train": (2, None),  # SurfaceSplat needs at least two training views
     "scene.n_test": (0, None),

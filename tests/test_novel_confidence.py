@@ -86,6 +86,10 @@ def test_photo_error_confirms_the_true_surface_only():
     centre = slice(12, 36)
     assert np.median(right[centre, centre]) < 0.01 < 0.03 < np.median(wrong[centre, centre])
     assert np.isinf(photo_error(rgb, surface_points(view, z), ~present, train, images)).all()
+    shifted = [np.roll(im, 1, axis=1) for im in images]  # every training image misregistered by one pixel
+    off = photo_error(rgb, surface_points(view, z), present, train, shifted)
+    tolerant = photo_error(rgb, surface_points(view, z), present, train, shifted, radius=1)
+    assert np.median(tolerant[centre, centre]) <= np.median(right[centre, centre]) < np.median(off[centre, centre])
     close = camera([0.0, 0.0, 0.3], res)  # sees a small patch of the plane only
     seen = np.isfinite(photo_error(rgb, surface_points(view, z), present, [close], [plane_image(close)[0]]))
     assert 0 < seen.mean() < 0.1

@@ -63,20 +63,22 @@ def nearest_views(view: View, train: Sequence[View], centre: np.ndarray, k: int)
 
 
 def photo_error(rgb: np.ndarray, points: np.ndarray, present: np.ndarray, others: Sequence[View],
-                images: Sequence[np.ndarray]) -> np.ndarray:
+                images: Sequence[np.ndarray], radius: int = 0) -> np.ndarray:
     """[H, W] mean absolute RGB difference between the render ``rgb`` [H, W, 3] and the images [h, w, 3] of ``others``
     at the projections of ``points`` [H, W, 3] (bilinear), the smallest over the views that see the point inside
-    their frame; inf where none does or the render has no surface (``present`` false)."""
+    their frame and over the pixel offsets up to ``radius`` around the projection (a misregistration of that many
+    pixels costs nothing); inf where no view sees it or the render has no surface (``present`` false)."""
     best = np.full(present.shape, np.inf)
     flat = points.reshape(-1, 3)
+    offsets = [(dx, dy) for dx in range(-radius, radius + 1) for dy in range(-radius, radius + 1)]
     for other, image in zip(others, images):
         uv, z = other.project(flat)
         uv = uv.reshape(*present.shape, 2).astype(np.float32) - 0.5  # pixel centres at +0.5 -> cv2's integer centres
         inside = (z.reshape(present.shape) > 0) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0)
         inside &= (uv[..., 0] <= other.width - 1) & (uv[..., 1] <= other.height - 1)
-        seen = cv2.remap(image, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        err = np.abs(seen - rgb).mean(-1)
-        best = np.where(inside, np.minimum(best, err), best)
+        for dx, dy in offsets:
+            seen = cv2.remap(image, uv[..., 0] + dx, uv[..., 1] + dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            best = np.where(inside, np.minimum(best, np.abs(seen - rgb).mean(-1)), best)
     return np.where(present, best, np.inf)
 
 
@@ -123,6 +125,6 @@ def confidence_map(
             raise ValueError("confidence_photo needs the training images")
         picked = nearest_views(view, train, centre, cfg.confidence_photo_views)
         images = [train_images[list(train).index(v)] for v in picked]
-        err = photo_error(rgb, surface_points(view, depth), present, picked, images)
+        err = photo_error(rgb, surface_points(view, depth), present, picked, images, cfg.confidence_photo_radius)
         conf *= np.where(present, np.exp(-0.5 * (np.minimum(err, 1e3) / cfg.confidence_photo) ** 2), 1.0)
     return conf.astype(np.float32)

@@ -94,4 +94,5 @@ class NovelViewsConfig:
     confidence_angle_deg: float = 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle at the rendered point between the ray and the nearest training camera's
     confidence_photo: float = 0.0  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = mean |RGB| difference between the render and the nearest training photographs at the rendered point (the smallest over them; none sees it: 0)
     confidence_photo_views: int = 2  # how many training views (nearest in direction from the object centre) confidence_photo compares with
+    confidence_photo_radius: int = 1  # confidence_photo takes the best match within this many pixels of the projection (the renders' depth is off by about a pixel: without it every texture edge counts as a mismatch)
     backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
