@@ -222,7 +222,7 @@ novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stage
   confidence_alpha: false  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
   confidence_depth: 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units)
   confidence_angle_deg: 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle to the nearest training camera's ray
-  confidence_photo: 0.0  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = |RGB| difference to the nearest training photos at the rendered point
+  confidence_photo: 0.05  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = |RGB| difference to the nearest training photos at the rendered point
   confidence_photo_views: 2  # training views (nearest in direction) confidence_photo compares with
   confidence_photo_radius: 1  # best match within this many pixels of the projection (tolerates the renders' ~1 px depth error)
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat

@@ -111,7 +111,8 @@ def test_render_novel_views_writes_the_confidence(rendered, tmp_path):
     root, ply = rendered
     mesh = tmp_path / "mesh.ply"
     trimesh.creation.icosphere(subdivisions=3, radius=0.45).export(mesh)
-    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True, confidence_depth=0.1, confidence_angle_deg=20)
+    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True, confidence_depth=0.1, confidence_angle_deg=20,
+                           confidence_photo=0.0)  # fmt: skip
     out = tmp_path / "novel"
     out.mkdir()
     res = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out, mesh=mesh)
@@ -122,8 +123,8 @@ def test_render_novel_views_writes_the_confidence(rendered, tmp_path):
     assert 0 < res.mean_confidence < 1 and abs(np.mean([m.mean() for m in maps]) - res.mean_confidence) < 0.01
     alpha_only = tmp_path / "alpha_only"
     alpha_only.mkdir()
-    a = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
-                               NovelViewsConfig(backend="reference", confidence_alpha=True), alpha_only)  # fmt: skip
+    alpha_cfg = NovelViewsConfig(backend="reference", confidence_alpha=True, confidence_photo=0.0)
+    a = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", alpha_cfg, alpha_only)
     assert a.mean_confidence > res.mean_confidence  # each further term can only lower it
     photo = tmp_path / "photo"
     photo.mkdir()
@@ -135,7 +136,7 @@ def test_render_novel_views_writes_the_confidence(rendered, tmp_path):
     plain = tmp_path / "plain"
     plain.mkdir()
     none = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene",
-                                  NovelViewsConfig(backend="reference"), plain)  # fmt: skip
+                                  NovelViewsConfig(backend="reference", confidence_photo=0.0), plain)  # fmt: skip
     assert none.mean_confidence is None and not (plain / "confidence").exists()
     assert all(v.confidence is None for v in Scene.load(plain).views)
 
@@ -145,7 +146,7 @@ def test_confidence_weights_reach_the_ray_weights(rendered, tmp_path):
     root, ply = rendered
     out = tmp_path / "novel"
     out.mkdir()
-    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True)
+    cfg = NovelViewsConfig(backend="reference", confidence_alpha=True, confidence_photo=0.0)
     run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out)
     train, extra = Scene.load(root / "scene").train_views, Scene.load(out).views
     pool = PixelPool(train + extra, [1.0] * len(train) + [0.5] * len(extra), torch.device("cpu"))

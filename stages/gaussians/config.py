@@ -88,11 +88,12 @@ class NovelViewsConfig:
     alpha_threshold: float = 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
     write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
     # Per-pixel confidence of the renders (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the
-    # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders).
+    # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders; 5-view bench: the photo
+    # term alone makes 1 cycle / SDF-only 0.986x on average against 0.998x, see the README).
     confidence_alpha: bool = False  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
     confidence_depth: float = 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units); object in only one of them = 0
     confidence_angle_deg: float = 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle at the rendered point between the ray and the nearest training camera's
-    confidence_photo: float = 0.0  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = mean |RGB| difference between the render and the nearest training photographs at the rendered point (the smallest over them; none sees it: 0)
+    confidence_photo: float = 0.05  # > 0: weigh object pixels by exp(-(e / this)^2 / 2), e = mean |RGB| difference between the render and the nearest training photographs at the rendered point (the smallest over them; none sees it: 0)
     confidence_photo_views: int = 2  # how many training views (nearest in direction from the object centre) confidence_photo compares with
     confidence_photo_radius: int = 1  # confidence_photo takes the best match within this many pixels of the projection (the renders' depth is off by about a pixel: without it every texture edge counts as a mismatch)
     backend: Backend = "auto"  # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
