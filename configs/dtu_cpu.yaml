@@ -5,6 +5,7 @@ stereo:
   depth_planes: 128     # planes per view and normal, instead of 192
 coarse_sdf:
   resolution: 64        # 64^3 grid instead of 96^3
+  hull_resolution: 64   # the carving grid measured in bench/results/dtu_cpu.md (auto would give 48 at 64^3; not re-measured)
   iterations: 1500      # instead of 10k
   batch_rays: 1024      # instead of 8192
   net_width: 64         # smaller colour MLP
