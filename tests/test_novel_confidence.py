@@ -93,7 +93,8 @@ def test_photo_error_confirms_the_true_surface_only():
     close = camera([0.0, 0.0, 0.3], res)  # sees a small patch of the plane only
     seen = np.isfinite(photo_error(rgb, surface_points(view, z), present, [close], [plane_image(close)[0]]))
     assert 0 < seen.mean() < 0.1
-    near = nearest_views(view, [camera([3.0, 0.0, 0.0]), *train, camera([0.0, 3.0, 0.5])], np.zeros(3), k=2)
+    candidates = [camera([3.0, 0.0, 0.0]), *train, camera([0.0, 3.0, 0.5])]
+    near = [candidates[i] for i in nearest_views(view, candidates, np.zeros(3), k=2)]
     assert sorted(v.c2w[0, 3] for v in near) == [-0.8, 0.8]
 
 

@@ -3,8 +3,8 @@
 A rendered view is not a photograph: near-transparent edges, surfaces the Gaussians place off the current mesh,
 directions far from every training camera (where 3DGS extrapolates) and points whose colour the nearest training
 photographs do not confirm (the Gaussians' surface is off the true one there, or hidden from those views) are less
-trustworthy. Each term is a weight in
-[0, 1]; the confidence is their product (``NovelViewsConfig.confidence_*``), FineSDF's per-ray loss weight.
+trustworthy. Each term is a weight in [0, 1]; the confidence is their product (``NovelViewsConfig.confidence_*``),
+FineSDF's per-ray loss weight.
 """
 from __future__ import annotations
 
@@ -52,14 +52,14 @@ def surface_points(view: View, depth: np.ndarray) -> np.ndarray:
     return origins + dirs * (depth / cos_z)[..., None]
 
 
-def nearest_views(view: View, train: Sequence[View], centre: np.ndarray, k: int) -> list[View]:
-    """The ``k`` training views whose direction from the object centre is closest to ``view``'s."""
+def nearest_views(view: View, train: Sequence[View], centre: np.ndarray, k: int) -> list[int]:
+    """Indices into ``train`` of the ``k`` views whose direction from the object centre is closest to ``view``'s."""
     def direction(v: View) -> np.ndarray:
         d = v.center - centre
         return d / max(float(np.linalg.norm(d)), 1e-9)
 
     cos = [float(direction(view) @ direction(t)) for t in train]
-    return [train[i] for i in np.argsort(cos)[::-1][:k]]
+    return [int(i) for i in np.argsort(cos)[::-1][:k]]
 
 
 def photo_error(rgb: np.ndarray, points: np.ndarray, present: np.ndarray, others: Sequence[View],
@@ -124,7 +124,7 @@ def confidence_map(
         if train_images is None:
             raise ValueError("confidence_photo needs the training images")
         picked = nearest_views(view, train, centre, cfg.confidence_photo_views)
-        images = [train_images[list(train).index(v)] for v in picked]
-        err = photo_error(rgb, surface_points(view, depth), present, picked, images, cfg.confidence_photo_radius)
-        conf *= np.where(present, np.exp(-0.5 * (np.minimum(err, 1e3) / cfg.confidence_photo) ** 2), 1.0)
+        err = photo_error(rgb, surface_points(view, depth), present, [train[i] for i in picked],
+                          [train_images[i] for i in picked], cfg.confidence_photo_radius)  # fmt: skip
+        conf *= np.where(present, np.exp(-0.5 * (err / cfg.confidence_photo) ** 2), 1.0)  # unseen (inf): 0
     return conf.astype(np.float32)

@@ -89,7 +89,7 @@ class NovelViewsConfig:
     write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
     # Per-pixel confidence of the renders (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the
     # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders; 5-view bench: the photo
-    # term alone makes 1 cycle / SDF-only 0.986x on average against 0.998x, see the README).
+    # term as configured makes 1 cycle / SDF-only 0.994x on average against 0.998x, see the README).
     confidence_alpha: bool = False  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
     confidence_depth: float = 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units); object in only one of them = 0
     confidence_angle_deg: float = 0.0  # > 0: weigh by exp(-(theta / this)^2 / 2), theta = angle at the rendered point between the ray and the nearest training camera's

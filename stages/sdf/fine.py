@@ -78,7 +78,7 @@ def color_net_shape(cfg: FineSDFConfig, color_pt: Path) -> tuple[int, int]:
     """(width, depth) of the fine colour MLPs: the configured ones, or where None the previous stage's colour net's
     (``color_pt``), or without one the shared default of both SDF stages."""
     saved = torch.load(color_pt, map_location="cpu", weights_only=True)["hparams"] if Path(color_pt).exists() else {}
-    width = cfg.net_width or saved.get("width", SDFTrainConfig.net_width)
+    width = cfg.net_width if cfg.net_width is not None else saved.get("width", SDFTrainConfig.net_width)
     depth = cfg.net_depth if cfg.net_depth is not None else saved.get("depth", SDFTrainConfig.net_depth)
     return int(width), int(depth)
 
