@@ -37,6 +37,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.feature_channels": (1, None),
     "*.*_freqs": (0, None),
     "*.fg_ratio": (0, 1),
+    "fine_sdf.extra_rays": (0, None),
     "*.*sigma": (0, None),  # blur widths in voxels (0 = off)
     "*.lr_final_ratio": (0, 1),
     "*.bbox_padding": (0, None),
@@ -80,7 +81,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
 }
 POSITIVE = ("*.lr*", "*.step_ratio", "*.inv_s_*", "demo.focal", "demo.radius", "tsdf.voxel_length", "tsdf.sdf_trunc",
             "*.position_lr_*", "*.feature_lr", "*.opacity_lr", "*.scaling_lr", "*.rotation_lr", "*.percent_dense",
-            "*.gaussian_*_lr*", "visual_hull.truncation", "cluster.poll_seconds", "evaluate.thresholds_*")
+            "*.gaussian_*_lr*", "fine_sdf.extra_rays", "visual_hull.truncation", "cluster.poll_seconds", "evaluate.thresholds_*")
 DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 TOP_LEVEL: dict[str, Any] = {"device": str, "threads": int}  # keys outside sections
 

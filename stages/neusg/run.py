@@ -27,11 +27,10 @@ from stages.neusg.config import NeuSGConfig
 from stages.neusg.guidance import Guidance
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.config import FineSDFConfig, MeshConfig
-from stages.sdf.fine import continued_config, initial_model, load_extra_views, resolution_schedule
+from stages.sdf.fine import continued_config, initial_model, load_extra_views, resolution_schedule, training_pool
 from stages.sdf.grid import GridGeometry
 from stages.sdf.io import read_sdf_h5
 from stages.sdf.mesh import run_extract_mesh
-from stages.sdf.rays import PixelPool
 from stages.sdf.train import CHECKPOINT as SDF_CHECKPOINT
 from stages.sdf.train import Trainer
 
@@ -260,9 +259,8 @@ def run_joint_sdf(
     sdf_cfg = continued_config(replace(sdf_cfg, eikonal_weight=cfg.eikonal_weight, rgb_loss=cfg.rgb_loss), read_sdf_h5(init_sdf))
     scene = load_train_scene(scene_dir)
     extra = load_extra_views(extra_scene_dirs)
-    views = scene.train_views + extra
     model = initial_model(init_sdf, sdf_cfg, device)
-    pool = PixelPool(views, [1.0] * len(scene.train_views) + [sdf_cfg.extra_weight] * len(extra), device)
+    pool = training_pool(scene.train_views, extra, sdf_cfg, device)
     phases, phase_steps = phase_schedule(cfg, sdf_cfg.iterations)
     gcfg = gaussian_config(cfg, len(phases) * phase_steps)
     torch.manual_seed(cfg.seed)

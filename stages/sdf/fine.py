@@ -19,7 +19,7 @@ from stages.sdf.grid import GridGeometry, resample
 from stages.sdf.io import SDFVolume, read_sdf_h5
 from stages.sdf.mesh import MeshResult, run_extract_mesh
 from stages.sdf.model import SDFModel
-from stages.sdf.rays import PixelPool
+from stages.sdf.rays import ExtraRays, PixelPool, RaySource
 from stages.sdf.train import Trainer
 
 
@@ -51,6 +51,18 @@ def load_extra_views(dirs: Sequence[Path]) -> list[View]:
             raise InputError(Path(d) / "scene.json", "no views with split 'extra'")
         views += extra
     return views
+
+
+def training_pool(
+    train: Sequence[View], extra: Sequence[View], cfg: FineSDFConfig, device: torch.device
+) -> RaySource:
+    """The pixels a fine-stage trainer draws from: the training views, plus the extra views (loss weight
+    ``cfg.extra_weight``) with ``cfg.extra_rays`` x ``batch_rays`` rays of their own a step."""
+    pool = PixelPool(train, [1.0] * len(train), device)
+    if not extra:
+        return pool
+    extra_rays = max(1, round(cfg.extra_rays * cfg.batch_rays))
+    return ExtraRays(pool, PixelPool(extra, [cfg.extra_weight] * len(extra), device), extra_rays)
 
 
 def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:
@@ -167,11 +179,9 @@ def run_fine_sdf(
     out_dir = Path(out_dir)
     scene = load_train_scene(scene_dir)
     extra = load_extra_views(extra_scene_dirs)
-    views = scene.train_views + extra
-    weights = [1.0] * len(scene.train_views) + [cfg.extra_weight] * len(extra)
     cfg = continued_config(cfg, read_sdf_h5(init_sdf))
     model = initial_model(init_sdf, cfg, device)
-    pool = PixelPool(views, weights, device)
+    pool = training_pool(scene.train_views, extra, cfg, device)
     trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=cfg.geo_rgb_weight)
     bbox = model.geom.bbox
     schedule = resolution_schedule(cfg)

@@ -1,8 +1,8 @@
 """Training pixels of a set of views, stored compactly, and random ray batches drawn from them."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional, Sequence
+from dataclasses import dataclass, fields
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -84,6 +84,10 @@ class PixelPool:
     def __len__(self) -> int:
         return len(self.rgb)
 
+    def batch_size(self, n: int) -> int:
+        """Rays in a batch of ``n``."""
+        return n
+
     def rays(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N], through the pixel centres or through
         ``offset`` [N, 2] (in [0, 1), from the pixel's corner)."""
@@ -124,3 +128,32 @@ class PixelPool:
             rot=self.c2w[vid, :3, :3],
             weight=self.view_weight[vid] * (self.confidence[pix].float() / 255.0),
         )
+
+
+class ExtraRays:
+    """The training views' pixels and the extra (rendered) views' pixels in two pools: a batch of ``n`` rays draws
+    all ``n`` from the training views, as a run without extra views does, and ``extra_rays`` more from the extra
+    views, so that the renders add supervision rather than take rays from the real views."""
+
+    def __init__(self, train: PixelPool, extra: PixelPool, extra_rays: int):
+        self.train, self.extra, self.extra_rays = train, extra, extra_rays
+        self.has_normals = train.has_normals or extra.has_normals
+        self.has_masks = train.has_masks or extra.has_masks
+
+    def __len__(self) -> int:
+        return len(self.train) + len(self.extra)
+
+    def batch_size(self, n: int) -> int:
+        """Rays in a batch of ``n``."""
+        return n + self.extra_rays
+
+    def batch(
+        self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None, jitter: bool = False
+    ) -> RayBatch:
+        """``n`` training rays, then ``extra_rays`` extra ones (see :meth:`PixelPool.batch`)."""
+        a = self.train.batch(n, fg_ratio, generator, jitter)
+        b = self.extra.batch(self.extra_rays, fg_ratio, generator, jitter)
+        return RayBatch(**{f.name: torch.cat([getattr(a, f.name), getattr(b, f.name)]) for f in fields(RayBatch)})
+
+
+RaySource = Union[PixelPool, ExtraRays]  # what a trainer draws its ray batches from

@@ -26,7 +26,7 @@ from stages.sdf.config import SDFTrainConfig
 from stages.sdf.io import write_sdf_h5
 from stages.sdf.model import SDFModel, save_color
 from stages.sdf.optim import SparseAdam
-from stages.sdf.rays import PixelPool, RayBatch
+from stages.sdf.rays import RayBatch, RaySource
 from stages.sdf.render import RenderSettings, render_rays, render_sdf
 
 CHECKPOINT = "checkpoint.pt"
@@ -100,11 +100,11 @@ class StepStats:
 
 
 class Trainer:
-    """Optimises an :class:`SDFModel` on a :class:`PixelPool` with the losses of ``cfg``.
+    """Optimises an :class:`SDFModel` on the ray batches of a :data:`RaySource` with the losses of ``cfg``.
 
     Args:
         model: initial model (tables are updated in place).
-        pool: training pixels.
+        pool: training pixels (with the extra views' own rays, if any).
         cfg: training settings.
         background: [3] colour behind the object.
         geo_rgb_weight: weight of the RGB loss on the dual model's first colour (``rgb_geo``), 0 for the coarse model.
@@ -114,7 +114,7 @@ class Trainer:
     """
 
     def __init__(
-        self, model: SDFModel, pool: PixelPool, cfg: SDFTrainConfig, background: np.ndarray, geo_rgb_weight: float = 0.0,
+        self, model: SDFModel, pool: RaySource, cfg: SDFTrainConfig, background: np.ndarray, geo_rgb_weight: float = 0.0,
         sdf_gradient: Optional[SDFGradient] = None,
     ):  # fmt: skip
         self.model, self.pool, self.cfg = model, pool, cfg
@@ -392,7 +392,7 @@ class Trainer:
     @property
     def rays_per_second(self) -> float:
         done = self.rows[-1]["iteration"] if self.rows else 0
-        return done * self.cfg.batch_rays / max(self.elapsed, 1e-9)
+        return done * self.pool.batch_size(self.cfg.batch_rays) / max(self.elapsed, 1e-9)
 
     @property
     def samples_per_ray(self) -> float:
