@@ -170,7 +170,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   position_freqs: 6      # positional-encoding frequencies of the position for the first (geometry) colour net
   geo_rgb_weight: 1.0    # weight of the RGB loss on the first colour net's output (the second gets 1)
   extra_weight: 1.0      # loss weight of the rays of the extra (3DGS-rendered) views
-  extra_rays: 1.0        # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views
+  extra_rays: 0.5        # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views
   carry_over: true       # start from the previous stage's feature grid and colour nets (where shapes match)
   continue_fine: true    # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
