@@ -81,7 +81,8 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
 }
 POSITIVE = ("*.lr*", "*.step_ratio", "*.inv_s_*", "demo.focal", "demo.radius", "tsdf.voxel_length", "tsdf.sdf_trunc",
             "*.position_lr_*", "*.feature_lr", "*.opacity_lr", "*.scaling_lr", "*.rotation_lr", "*.percent_dense",
-            "*.gaussian_*_lr*", "fine_sdf.extra_rays", "visual_hull.truncation", "cluster.poll_seconds", "evaluate.thresholds_*")
+            "*.gaussian_*_lr*", "fine_sdf.extra_rays", "visual_hull.truncation", "cluster.poll_seconds",
+            "evaluate.thresholds_*")
 DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 TOP_LEVEL: dict[str, Any] = {"device": str, "threads": int}  # keys outside sections
 
