@@ -102,7 +102,7 @@ class FineSDFConfig(SDFTrainConfig):
     position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views
-    extra_rays: float = 0.5  # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views (0.5: 1 cycle 0.984x SDF-only at 10 views, 1.0: 0.991x, pooled: 1.013x)
+    extra_rays: float = 0.5  # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views (1 cycle / SDF-only at 10 views: 0.984x at 0.5, 0.991x at 1.0, 1.013x pooled; see the README)
     carry_over: bool = True  # start from the previous stage's feature grid and colour nets (where shapes match)
     continue_fine: bool = True  # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
 
