@@ -138,10 +138,6 @@ class ExtraRays:
     def __init__(self, train: PixelPool, extra: PixelPool, extra_rays: int):
         self.train, self.extra, self.extra_rays = train, extra, extra_rays
         self.has_normals = train.has_normals or extra.has_normals
-        self.has_masks = train.has_masks or extra.has_masks
-
-    def __len__(self) -> int:
-        return len(self.train) + len(self.extra)
 
     def batch_size(self, n: int) -> int:
         """Rays in a batch of ``n``."""
