@@ -26,6 +26,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.anchor_batch": (1, None),
     "*.*chunk": (1, None),
     "*.render_supersample": (1, 8),
+    "*.edge_rays": (1, 8),
     "*.*_every": (1, None),
     "*.log_every": (0, None),  # 0 = auto
     "*.checkpoint_every": (0, None),  # 0 = auto

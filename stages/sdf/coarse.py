@@ -156,7 +156,7 @@ def run_coarse_sdf(
     scene = load_train_scene(scene_dir)
     cfg = with_start_sharpness(cfg, init_sdf)
     model, from_masks = initial_model(scene, cfg, device, init_sdf)
-    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
+    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device, cfg.edge_rays)
     anchor = None
     if cfg.anchor_points not in get_args(AnchorPoints):
         raise ValueError(f"coarse_sdf.anchor_points must be one of {get_args(AnchorPoints)}, not {cfg.anchor_points!r}")

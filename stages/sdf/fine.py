@@ -58,11 +58,11 @@ def training_pool(
 ) -> RaySource:
     """The pixels a fine-stage trainer draws from: the training views, plus the extra views (loss weight
     ``cfg.extra_weight``) with ``cfg.extra_rays`` x ``batch_rays`` rays of their own a step."""
-    pool = PixelPool(train, [1.0] * len(train), device)
+    pool = PixelPool(train, [1.0] * len(train), device, cfg.edge_rays)
     if not extra:
         return pool
     extra_rays = max(1, round(cfg.extra_rays * cfg.batch_rays))
-    return ExtraRays(pool, PixelPool(extra, [cfg.extra_weight] * len(extra), device), extra_rays)
+    return ExtraRays(pool, PixelPool(extra, [cfg.extra_weight] * len(extra), device, cfg.edge_rays), extra_rays)
 
 
 def resolution_schedule(cfg: FineSDFConfig) -> dict[int, int]:

@@ -13,16 +13,27 @@ from stages.scene.model import View
 
 @dataclass
 class RayBatch:
-    """A batch of training rays and what they should render."""
+    """A batch of training pixels, what they should render, and the rays that render them (one a pixel, or
+    several on a supersampled pixel, averaged by :meth:`pixel_mean`)."""
 
     origins: torch.Tensor  # [R, 3]
     dirs: torch.Tensor  # [R, 3] unit
-    rgb: torch.Tensor  # [R, 3] target colour
-    mask: torch.Tensor  # [R] 1 object / 0 background / -1 unknown (view without a mask)
-    normal: torch.Tensor  # [R, 3] camera-frame normal prior (zero where none)
-    normal_valid: torch.Tensor  # [R] bool
-    rot: torch.Tensor  # [R, 3, 3] camera-to-world rotation of each ray's view
-    weight: torch.Tensor  # [R] per-ray loss weight
+    pixel: torch.Tensor  # [R] long: the pixel (row of the fields below) each ray belongs to
+    rgb: torch.Tensor  # [N, 3] target colour
+    mask: torch.Tensor  # [N] object coverage in [0, 1] / -1 unknown (view without a mask)
+    normal: torch.Tensor  # [N, 3] camera-frame normal prior (zero where none)
+    normal_valid: torch.Tensor  # [N] bool
+    rot: torch.Tensor  # [N, 3, 3] camera-to-world rotation of each pixel's view
+    weight: torch.Tensor  # [N] per-pixel loss weight
+
+    def pixel_mean(self, values: torch.Tensor) -> torch.Tensor:
+        """Per-ray ``values`` [R, ...] averaged over each pixel's rays: [N, ...]."""
+        n = len(self.rgb)
+        if len(values) == n:  # one ray a pixel, in pixel order
+            return values
+        count = torch.zeros(n, device=values.device).index_add_(0, self.pixel, torch.ones_like(self.pixel, dtype=torch.float))
+        total = values.new_zeros((n, *values.shape[1:])).index_add(0, self.pixel, values)
+        return total / count.view(-1, *[1] * (values.dim() - 1)).to(values.dtype)
 
 
 def _check_shape(path, arr: np.ndarray, view: View, what: str) -> None:
@@ -32,22 +43,30 @@ def _check_shape(path, arr: np.ndarray, view: View, what: str) -> None:
 
 class PixelPool:
     """All pixels of some views (colours as uint8, masks, normal priors, per-pixel confidence) and their cameras, on
-    ``device``. A ray's loss weight is its view's weight times its pixel's confidence (1 where a view has none)."""
+    ``device``. A ray's loss weight is its view's weight times its pixel's confidence (1 where a view has none).
 
-    def __init__(self, views: Sequence[View], weights: Sequence[float], device: torch.device):
+    With ``edge_rays`` f > 1, a pixel on the anti-aliased edge of its mask (coverage strictly between 0 and 1) is
+    rendered by f x f rays on a regular sub-pixel grid (its box filter, as the photograph integrates it) and its mask
+    target is the coverage; every other pixel by one ray, its mask target 0 or 1 (coverage above one half)."""
+
+    def __init__(self, views: Sequence[View], weights: Sequence[float], device: torch.device, edge_rays: int = 1):
         if not views:
             raise ValueError("no views to train on")
-        rgb, mask, normal, nvalid, view_id, confidence = [], [], [], [], [], []
+        if edge_rays < 1:
+            raise ValueError(f"edge_rays must be >= 1, not {edge_rays}")
+        rgb, mask, coverage, normal, nvalid, view_id, confidence = [], [], [], [], [], [], []
         for i, v in enumerate(views):
             img = v.load_rgb()
             _check_shape(v.image, img, v, "image")
             rgb.append(torch.from_numpy(np.round(img * 255).astype(np.uint8)).view(-1, 3))
-            m = v.load_mask()
-            if m is not None:
-                _check_shape(v.mask, m, v, "mask")
-                mask.append(torch.from_numpy(m.astype(np.int8)).view(-1))
+            c = v.load_coverage()
+            if c is not None:
+                _check_shape(v.mask, c, v, "mask")
+                mask.append(torch.from_numpy((c > 0.5).astype(np.int8)).view(-1))
+                coverage.append(torch.from_numpy(np.round(c * 255).astype(np.uint8)).view(-1))
             else:
                 mask.append(torch.full((v.height * v.width,), -1, dtype=torch.int8))
+                coverage.append(torch.zeros(v.height * v.width, dtype=torch.uint8))
             n = v.load_normal()
             if n is not None:
                 _check_shape(v.normal, n, v, "normal map")
@@ -67,6 +86,8 @@ class PixelPool:
         self.device = device
         self.rgb = torch.cat(rgb).to(device)  # [P, 3] uint8
         self.mask = torch.cat(mask).to(device)  # [P] int8
+        self.coverage = torch.cat(coverage).to(device)  # [P] uint8, 255 = covered (0 without a mask)
+        self.edge_rays = edge_rays
         self.normal = torch.cat(normal).to(device)  # [P, 3] half
         self.normal_valid = torch.cat(nvalid).to(device)  # [P] bool
         self.view_id = torch.cat(view_id).to(device).long()  # [P]
@@ -115,14 +136,31 @@ class PixelPool:
         return self.take(pix, torch.rand(n, 2, **g) if jitter else None)
 
     def take(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> RayBatch:
-        """The rays of flat pixel indices [N] (through ``offset`` [N, 2] in the pixel, default its centre)."""
-        o, d = self.rays(pix, offset)
+        """The pixels of flat pixel indices [N] and their rays (through ``offset`` [N, 2] in the pixel, default its
+        centre; an edge pixel with ``edge_rays`` > 1 through its sub-pixel grid instead)."""
+        n = len(pix)
+        mask = self.mask[pix].float()
+        ray_pixel = torch.arange(n, device=pix.device)
+        off = torch.full((n, 2), 0.5, device=pix.device) if offset is None else offset
+        f = self.edge_rays
+        if f > 1:
+            cov = self.coverage[pix]
+            edge = ((cov > 0) & (cov < 255)).nonzero().squeeze(1)  # [E]
+            mask[edge] = cov[edge].float() / 255.0
+            sub = (torch.arange(f, device=pix.device).float() + 0.5) / f
+            grid = torch.stack(torch.meshgrid(sub, sub, indexing="xy"), -1).view(-1, 2)  # [f*f, 2]
+            keep = torch.ones(n, dtype=torch.bool, device=pix.device)
+            keep[edge] = False
+            ray_pixel = torch.cat([ray_pixel[keep], edge.repeat_interleave(f * f)])
+            off = torch.cat([off[keep], grid.repeat(len(edge), 1)])
+        o, d = self.rays(pix[ray_pixel], off)
         vid = self.view_id[pix]
         return RayBatch(
             origins=o,
             dirs=d,
+            pixel=ray_pixel,
             rgb=self.rgb[pix].float() / 255.0,
-            mask=self.mask[pix].float(),
+            mask=mask,
             normal=self.normal[pix].float(),
             normal_valid=self.normal_valid[pix],
             rot=self.c2w[vid, :3, :3],
@@ -149,6 +187,7 @@ class ExtraRays:
         """``n`` training rays, then ``extra_rays`` extra ones (see :meth:`PixelPool.batch`)."""
         a = self.train.batch(n, fg_ratio, generator, jitter)
         b = self.extra.batch(self.extra_rays, fg_ratio, generator, jitter)
+        b.pixel = b.pixel + len(a.rgb)
         return RayBatch(**{f.name: torch.cat([getattr(a, f.name), getattr(b, f.name)]) for f in fields(RayBatch)})
 
 

@@ -211,6 +211,7 @@ class Trainer:
             cfg.section,
         )
         out = render_rays(model, batch.origins, batch.dirs, settings, self.occupancy, self.gather, self.generator)
+        out.update({k: batch.pixel_mean(out[k]) for k in ("rgb", "rgb_geo", "acc", "normal") if k in out})
         wsum = batch.weight.sum().clamp(min=1e-8)  # (a batch of zero-confidence rays contributes nothing)
         mse = ((out["rgb"].detach() - batch.rgb) ** 2).mean()
         loss_rgb = (photometric(out["rgb"], batch.rgb, cfg.rgb_loss) * batch.weight).sum() / wsum
