@@ -164,7 +164,7 @@ def measure(kind: str, resolution: int, rays: int, steps: int, work: Path, devic
                             iterations=2 * steps)  # fmt: skip
         cfg.inv_s_start = cfg.inv_s_end = (cfg.inv_s_start + cfg.inv_s_end) / 2
         model = fine_initial_model(work / "coarse" / "sdf.h5", cfg, device)
-    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device)
+    pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device, cfg.edge_rays)
     trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=1.0 if kind == "fine" else 0.0)
     candidates = []
     march = R.march

@@ -90,7 +90,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
   pixel_jitter: false    # training rays through a random point of their pixel (its box filter) instead of the centre
-  edge_rays: 1           # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target; 1 = one ray through the centre
+  edge_rays: 2           # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target (their box filter, as the photograph integrates it); 1 = one ray through the centre
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
@@ -148,7 +148,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   normal_weight: 0.05    # weight of the normal-consistency loss vs the monocular prior (off without priors)
   fg_ratio: 0.8          # fraction of each batch drawn from mask foreground pixels (when masks exist)
   pixel_jitter: false    # training rays through a random point of their pixel (its box filter) instead of the centre
-  edge_rays: 1           # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target; 1 = one ray through the centre
+  edge_rays: 2           # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target (their box filter, as the photograph integrates it); 1 = one ray through the centre
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: null        # hidden width of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_width), so carry_over keeps it
   net_depth: null        # hidden layers of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_depth)

@@ -43,7 +43,7 @@ class SDFTrainConfig:
     normal_weight: float = 0.05  # weight of the normal-consistency loss vs the monocular prior (off without priors)
     fg_ratio: float = 0.8  # fraction of each batch drawn from mask foreground pixels (when masks exist)
     pixel_jitter: bool = False  # training rays through a random point of their pixel (its box filter) instead of the centre
-    edge_rays: int = 1  # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target; 1 = one ray through the centre
+    edge_rays: int = 2  # rays per pixel side on training pixels at the anti-aliased mask edge (coverage strictly between 0 and 1), averaged, the coverage their mask target (their box filter, as the photograph integrates it); 1 = one ray through the centre
     diffuse_shortcut: bool = True  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
