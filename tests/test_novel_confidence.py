@@ -158,3 +158,26 @@ def test_confidence_weights_reach_the_ray_weights(rendered, tmp_path):
     expect = np.concatenate([np.round(v.load_confidence() * 255).ravel() / 255 for v in extra]) * 0.5
     assert np.allclose(weight[n_train:].numpy(), expect, atol=1e-6)
     assert weight[n_train:].min() < 0.1 and weight[n_train:].max() == pytest.approx(0.5)  # edges weigh less
+
+
+def test_mask_coverage_writes_the_alpha_as_the_object_coverage(rendered, tmp_path):
+    """With ``mask_coverage`` the renders' masks are the alpha (0 / 1 within the margin), so that FineSDF's edge rays
+    train their outline pixels; without it alpha > threshold."""
+    from stages.gaussians.novel import coverage
+    from stages.scene.model import read_unit_gray
+
+    alpha = np.array([0.0, 0.01, 0.3, 0.6, 0.99, 1.0], np.float32)
+    assert np.allclose(coverage(alpha, 0.02), [0.0, 0.0, 0.3, 0.6, 1.0, 1.0])
+    root, ply = rendered
+    masks = {}
+    for margin in (0.0, 0.02):
+        out = tmp_path / f"novel{margin}"
+        out.mkdir()
+        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, mask_coverage=margin)
+        run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out)
+        views = Scene.load(out).views
+        masks[margin] = [(v.load_coverage(), read_unit_gray(out / "alpha" / f"{v.name}.png", "alpha")) for v in views]
+    for (hard, a), (soft, _) in zip(masks[0.0], masks[0.02]):
+        assert set(np.unique(hard)) <= {0.0, 1.0} and np.array_equal(hard == 1, a > 0.5)
+        fractional = (soft > 0) & (soft < 1)
+        assert fractional.any() and np.allclose(soft[fractional], a[fractional], atol=1 / 255)
