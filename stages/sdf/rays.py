@@ -106,7 +106,7 @@ class PixelPool:
         return len(self.rgb)
 
     def batch_size(self, n: int) -> int:
-        """Rays in a batch of ``n``."""
+        """Pixels in a batch of ``n`` (each rendered by one ray, an edge pixel by ``edge_rays``^2)."""
         return n
 
     def rays(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,8 +126,9 @@ class PixelPool:
     def batch(
         self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None, jitter: bool = False
     ) -> RayBatch:
-        """``n`` random rays; ``fg_ratio`` of them from mask foreground pixels when masks exist; with ``jitter``
-        through a uniform random point of each pixel instead of its centre."""
+        """``n`` random pixels and their rays; ``fg_ratio`` of them from mask foreground pixels when masks exist;
+        with ``jitter`` through a uniform random point of each pixel instead of its centre (edge pixels with
+        ``edge_rays`` > 1: their sub-pixel grid)."""
         n_fg = int(round(n * fg_ratio)) if len(self.foreground) else 0
         g = dict(device=self.device, generator=generator)
         pix = torch.randint(len(self), (n - n_fg,), **g)
@@ -178,7 +179,7 @@ class ExtraRays:
         self.has_normals = train.has_normals or extra.has_normals
 
     def batch_size(self, n: int) -> int:
-        """Rays in a batch of ``n``."""
+        """Pixels in a batch of ``n``: the training views' and the extra views'."""
         return n + self.extra_rays
 
     def batch(
