@@ -31,9 +31,9 @@ class RayBatch:
         n = len(self.rgb)
         if len(values) == n:  # one ray a pixel, in pixel order
             return values
-        count = torch.zeros(n, device=values.device).index_add_(0, self.pixel, torch.ones_like(self.pixel, dtype=torch.float))
+        count = torch.bincount(self.pixel, minlength=n).to(values.dtype)  # [N]
         total = values.new_zeros((n, *values.shape[1:])).index_add(0, self.pixel, values)
-        return total / count.view(-1, *[1] * (values.dim() - 1)).to(values.dtype)
+        return total / count.view(-1, *[1] * (values.dim() - 1))
 
 
 def _check_shape(path, arr: np.ndarray, view: View, what: str) -> None:
@@ -109,13 +109,12 @@ class PixelPool:
         """Pixels in a batch of ``n`` (each rendered by one ray, an edge pixel by ``edge_rays``^2)."""
         return n
 
-    def rays(self, pix: torch.Tensor, offset: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N], through the pixel centres or through
-        ``offset`` [N, 2] (in [0, 1), from the pixel's corner)."""
+    def rays(self, pix: torch.Tensor, off: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N], through ``off`` [N, 2] (in [0, 1),
+        from the pixel's corner; 0.5 = its centre)."""
         vid = self.view_id[pix]
         local = pix - self.start[vid]
         w = self.width[vid]
-        off = torch.full((len(pix), 2), 0.5, device=pix.device) if offset is None else offset
         uv1 = torch.stack([(local % w).float() + off[:, 0], (local // w).float() + off[:, 1],
                            torch.ones_like(local).float()], -1)  # fmt: skip
         d_cam = (self.K_inv[vid] @ uv1[:, :, None])[:, :, 0]
@@ -185,7 +184,7 @@ class ExtraRays:
     def batch(
         self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None, jitter: bool = False
     ) -> RayBatch:
-        """``n`` training rays, then ``extra_rays`` extra ones (see :meth:`PixelPool.batch`)."""
+        """``n`` training pixels, then ``extra_rays`` extra ones (see :meth:`PixelPool.batch`)."""
         a = self.train.batch(n, fg_ratio, generator, jitter)
         b = self.extra.batch(self.extra_rays, fg_ratio, generator, jitter)
         b.pixel = b.pixel + len(a.rgb)
