@@ -108,3 +108,7 @@ def test_edge_rays_render_the_coverage_of_the_true_silhouette(tmp_path) -> None:
     trainer = Trainer(model, PixelPool([view], [1.0], torch.device("cpu"), cfg.edge_rays), cfg, np.ones(3))
     stats = trainer.step(0)  # per-pixel losses of the averaged rays
     assert np.isfinite(stats.loss) and stats.mask > 0
+    assert stats.rays > cfg.batch_rays  # the edge pixels' 4 x 4 rays are counted, not the 256 pixels
+    trainer.rows, trainer.elapsed = [trainer._log_row([stats]), {**trainer._log_row([stats]), "iteration": 3}], 2.0
+    assert trainer.rays_per_second == 3 * stats.rays / 2.0
+    assert trainer.rows[0]["samples_per_ray"] == round(stats.samples / stats.rays, 2)

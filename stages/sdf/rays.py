@@ -105,10 +105,6 @@ class PixelPool:
     def __len__(self) -> int:
         return len(self.rgb)
 
-    def batch_size(self, n: int) -> int:
-        """Pixels in a batch of ``n`` (each rendered by one ray, an edge pixel by ``edge_rays``^2)."""
-        return n
-
     def rays(self, pix: torch.Tensor, off: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Origins [N, 3] and unit directions [N, 3] of flat pixel indices [N], through ``off`` [N, 2] (in [0, 1),
         from the pixel's corner; 0.5 = its centre)."""
@@ -176,10 +172,6 @@ class ExtraRays:
     def __init__(self, train: PixelPool, extra: PixelPool, extra_rays: int):
         self.train, self.extra, self.extra_rays = train, extra, extra_rays
         self.has_normals = train.has_normals or extra.has_normals
-
-    def batch_size(self, n: int) -> int:
-        """Pixels in a batch of ``n``: the training views' and the extra views'."""
-        return n + self.extra_rays
 
     def batch(
         self, n: int, fg_ratio: float, generator: Optional[torch.Generator] = None, jitter: bool = False

@@ -32,7 +32,7 @@ from stages.sdf.render import RenderSettings, render_rays, render_sdf
 CHECKPOINT = "checkpoint.pt"
 MOVABLE_RING = 2  # voxels around the visual hull whose SDF is trained (samples in its 1-voxel ring read 1 further)
 LOG_FIELDS = [
-    "iteration", "loss", "rgb", "mask", "normal", "eikonal", "tv_sdf", "inv_s", "psnr", "samples_per_ray",
+    "iteration", "loss", "rgb", "mask", "normal", "eikonal", "tv_sdf", "inv_s", "psnr", "rays", "samples_per_ray",
     "lr_factor", "seconds",
 ]  # fmt: skip
 
@@ -96,6 +96,7 @@ class StepStats:
     eikonal: float
     tv_sdf: float
     psnr: float
+    rays: int  # rays rendered (an edge pixel's edge_rays^2, the extra views' included)
     samples: int
 
 
@@ -282,6 +283,7 @@ class Trainer:
             eikonal=float(loss_eik.detach()),
             tv_sdf=tv,
             psnr=float(-10 * torch.log10(mse.clamp(min=1e-10))),
+            rays=len(batch.origins),
             samples=n_samples,
         )
 
@@ -368,7 +370,8 @@ class Trainer:
             "iteration": self.iteration,
             **{k: round(mean(k), 6) for k in ("loss", "rgb", "mask", "normal", "eikonal", "tv_sdf", "psnr")},
             "inv_s": round(self.model.inv_s, 3),
-            "samples_per_ray": round(mean("samples") / self.cfg.batch_rays, 2),
+            "rays": round(mean("rays"), 1),  # rays a step, the mean over the row's window
+            "samples_per_ray": round(mean("samples") / max(mean("rays"), 1.0), 2),
             "lr_factor": round(self.lr_factor(self.iteration), 5),
             "seconds": round(self.elapsed, 2),
         }
@@ -392,8 +395,9 @@ class Trainer:
 
     @property
     def rays_per_second(self) -> float:
-        done = self.rows[-1]["iteration"] if self.rows else 0
-        return done * self.pool.batch_size(self.cfg.batch_rays) / max(self.elapsed, 1e-9)
+        """Rays rendered a second (an edge pixel counts its edge_rays^2 rays), over the run so far."""
+        steps = np.diff([0] + [r["iteration"] for r in self.rows])
+        return float(np.dot(steps, [r["rays"] for r in self.rows])) / max(self.elapsed, 1e-9)
 
     @property
     def samples_per_ray(self) -> float:
