@@ -219,9 +219,9 @@ expand_poses:           # ExpandPoses: new camera poses from the training camera
   max_elevation_deg: 80.0  # parallax: no new camera beyond this elevation above / below the horizon
   seed: 0               # random seed of the perturbation
 novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stages/gaussians/config.py)
-  alpha_threshold: 0.5  # pixels with rendered alpha above this are object in masks/<name>.png
+  alpha_threshold: 0.5  # pixels with rendered alpha above this are object (masks/<name>.png with mask_coverage 0; the confidence terms' object pixels)
   write_masks: true     # also write masks/ (FineSDF can then use the rendered views with a mask loss)
-  mask_coverage: 0.0    # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1
+  mask_coverage: 0.02   # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1 (bench/quality.py: 0.02 better in cycles 1 and 2, see the README)
   # per-pixel confidence (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the terms on
   confidence_alpha: false  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
   confidence_depth: 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units)
