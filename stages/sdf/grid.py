@@ -1,5 +1,5 @@
 """Dense voxel grids over a bounding box: geometry, trilinear sampling (values + central-difference gradients),
-resampling, touched-voxel sets and stencil regularisers.
+resampling, touched-voxel sets, stencil regularisers and whole-grid smoothing.
 
 A grid stores one value row per grid *point*; point (i, j, k) sits at ``origin + (i, j, k) * voxel_size`` and its
 flat index is ``i * Y * Z + j * Z + k``. Tables are ``[V, D]`` (V = X * Y * Z points, D channels).
@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 import torch
 import torch.nn.functional as F
 
@@ -255,6 +256,28 @@ def blur_dense(table: torch.Tensor, geom: GridGeometry, kernel: torch.Tensor) ->
         pad[2 * (2 - axis)] = pad[2 * (2 - axis) + 1] = r  # F.pad counts from the last axis
         vol = F.conv3d(F.pad(vol, pad, mode="replicate"), k.view(view))
     return vol.reshape(-1, 1)
+
+
+def thin_plate_fairing(volume: np.ndarray, tau: float) -> np.ndarray:
+    """``volume`` [X, Y, Z] after a time ``tau`` (voxels^4) of the thin-plate flow ``v_t = -laplacian^2 v``.
+
+    Solved exactly in the cosine basis (DCT-II), where the discrete Laplacian is diagonal with eigenvalues
+    ``sum_axis 2 (1 - cos(pi k / n))``: each mode is damped by ``exp(-tau eigenvalue^2)``. The volume is first
+    extended by odd reflection (linear extrapolation) far enough that the cosine basis's even reflection at the
+    extended border moves the original one by under 0.02 voxels. A linear field is kept, and so is the distance to a
+    sphere (biharmonic off its centre), which a Gaussian blur moves inwards by about sigma^2 / R; undulations a few
+    voxels across are damped far more than by a blur that keeps the same coarse shapes.
+    """
+    pad = int(np.ceil(6 * tau**0.25))
+    ext = np.pad(volume.astype(np.float64), pad, mode="reflect", reflect_type="odd")
+    eig = np.zeros(ext.shape)
+    for axis, n in enumerate(ext.shape):
+        shape = [1, 1, 1]
+        shape[axis] = n
+        eig = eig + (2 * (1 - np.cos(np.pi * np.arange(n) / n))).reshape(shape)
+    coeffs = scipy.fft.dctn(ext, type=2, norm="ortho", workers=-1)
+    out = scipy.fft.idctn(coeffs * np.exp(-tau * eig**2), type=2, norm="ortho", workers=-1)
+    return out[pad:-pad, pad:-pad, pad:-pad]
 
 
 def smooth_sparse(

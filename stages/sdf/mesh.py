@@ -1,4 +1,5 @@
-"""ExtractMesh: marching cubes on an SDF grid resampled to its own resolution, then largest-component cleaning."""
+"""ExtractMesh: marching cubes on an SDF grid (blurred, thin-plate faired) resampled to its own resolution, then
+largest-component cleaning."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -7,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
+from scipy import ndimage
 from skimage import measure
 
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.sdf.config import MeshConfig
-from stages.sdf.grid import GridGeometry, blur_dense, gaussian_kernel, resample
+from stages.sdf.grid import GridGeometry, blur_dense, gaussian_kernel, resample, thin_plate_fairing
 from stages.sdf.io import SDFVolume, read_sdf_h5
 
 
@@ -31,22 +33,43 @@ class MeshResult:
     area: float  # surface area of mesh.ply (normalised units)
 
 
-def marching_cubes(
-    vol: SDFVolume, dst: GridGeometry, chunk: int, source: Path, smooth_sigma: float = 0.0
-) -> trimesh.Trimesh:
-    """Zero level set of the SDF, blurred by ``smooth_sigma`` voxels of its own grid (0: as it is) and resampled
-    trilinearly onto the grid ``dst``, in world coordinates.
+def smoothed_sdf(vol: SDFVolume, cfg: MeshConfig) -> np.ndarray:
+    """The SDF grid [X, Y, Z] whose zero level ExtractMesh meshes: blurred by ``cfg.smooth_sigma`` voxels and, with
+    ``cfg.fairing_tau`` > 0, thin-plate faired within thickness-aware limits.
+
+    The fairing changes the blurred field by at most the local half-thickness of the part less ``fairing_margin``
+    voxels where it removes material (raises the SDF), and of the gap where it adds material: the half-thickness at a
+    point is the largest |SDF| of the blurred field on that side of the surface within ``fairing_radius`` grid points.
+    Walls a few voxels thick lose their bumps; a leg or a handle about as thin as the margin keeps the blurred shape
+    instead of being cut through. Points outside the visual hull stay positive throughout.
+    """
+    hull = torch.from_numpy(vol.hull)
+    voxel = vol.geom.voxel_size
+    sdf = torch.where(hull, torch.from_numpy(vol.sdf), torch.from_numpy(vol.sdf).clamp(min=voxel))
+    base = sdf
+    if cfg.smooth_sigma > 0:  # a linear field (a flat wall) is kept; voxel-scale undulations are damped
+        base = blur_dense(sdf.reshape(-1, 1), vol.geom, gaussian_kernel(cfg.smooth_sigma)).view(sdf.shape)
+        base = torch.where(hull, base, base.clamp(min=voxel)).to(sdf.dtype)
+    if cfg.fairing_tau <= 0:
+        return base.numpy()
+    base_np = base.numpy().astype(np.float64)
+    window = 2 * cfg.fairing_radius + 1
+    margin = cfg.fairing_margin * voxel
+    max_raise = np.maximum(ndimage.grey_dilation(np.maximum(-base_np, 0), size=window) - margin, 0)
+    max_lower = np.maximum(ndimage.grey_dilation(np.maximum(base_np, 0), size=window) - margin, 0)
+    faired = base_np + np.clip(thin_plate_fairing(sdf.numpy(), cfg.fairing_tau) - base_np, -max_lower, max_raise)
+    return np.where(vol.hull, faired, np.maximum(faired, voxel)).astype(np.float32)
+
+
+def marching_cubes(vol: SDFVolume, dst: GridGeometry, cfg: MeshConfig, source: Path) -> trimesh.Trimesh:
+    """Zero level set of the SDF smoothed as ``cfg`` says (:func:`smoothed_sdf`) and resampled trilinearly onto the
+    grid ``dst``, in world coordinates.
 
     Points outside the visual hull are held positive and the volume is closed by a positive border, so the surface
     is closed. Faces are oriented outward (towards positive SDF).
     """
-    hull = torch.from_numpy(vol.hull)
-    sdf = torch.from_numpy(vol.sdf)
-    sdf = torch.where(hull, sdf, sdf.clamp(min=vol.geom.voxel_size))
-    if smooth_sigma > 0:  # a linear field (a flat wall) is kept; voxel-scale undulations are damped
-        sdf = blur_dense(sdf.reshape(-1, 1), vol.geom, gaussian_kernel(smooth_sigma)).view(sdf.shape).to(sdf.dtype)
-        sdf = torch.where(hull, sdf, sdf.clamp(min=vol.geom.voxel_size))
-    fine = resample(sdf, vol.geom, dst, chunk).numpy()
+    sdf = torch.from_numpy(smoothed_sdf(vol, cfg))
+    fine = resample(sdf, vol.geom, dst, cfg.chunk).numpy()
     fine = np.pad(fine, 1, constant_values=max(dst.voxel_size, float(np.abs(fine).max())))
     if not (fine.min() < 0 < fine.max()):
         raise InputError(source, "no zero level set (the SDF does not change sign)")
@@ -89,7 +112,7 @@ def run_extract_mesh(
     vol = read_sdf_h5(sdf_h5)
     progress(0.0, "marching cubes")
     geom = GridGeometry.from_bbox(vol.geom.bbox, cfg.resolution)
-    raw = marching_cubes(vol, geom, cfg.chunk, Path(sdf_h5), cfg.smooth_sigma)
+    raw = marching_cubes(vol, geom, cfg, Path(sdf_h5))
     raw.export(out_dir / "mesh_raw.ply")
     progress(0.7, "cleaning mesh")
     cleaned, n_components = largest_component(raw)
