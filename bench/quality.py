@@ -110,8 +110,9 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         sub = [r for r in rows if r["views"] == views]
         lines += [f"## {views} training views", "", "| scene | method | " + " | ".join(COLUMNS) + " |",
                   "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
-        for r in sub:
-            lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |")
+        for r in sub:  # a row kept from an earlier run names its commit
+            method = r["method"] if r.get("commit") == meta["commit"] else f"{r['method']} ({r.get('commit')})"
+            lines.append(f"| {r['scene']} | {method} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |")
         lines.append("")
         for method in METHODS:
             ratios = [r["vs_hull"] for r in sub if r["method"] == method and r.get("vs_hull") is not None]
