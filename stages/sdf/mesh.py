@@ -43,22 +43,25 @@ def smoothed_sdf(vol: SDFVolume, cfg: MeshConfig) -> np.ndarray:
     Walls a few voxels thick lose their bumps; a leg or a handle about as thin as the margin keeps the blurred shape
     instead of being cut through. Points outside the visual hull stay positive throughout.
     """
-    hull = torch.from_numpy(vol.hull)
     voxel = vol.geom.voxel_size
-    sdf = torch.where(hull, torch.from_numpy(vol.sdf), torch.from_numpy(vol.sdf).clamp(min=voxel))
+
+    def outside_positive(field: np.ndarray) -> np.ndarray:
+        return np.where(vol.hull, field, np.maximum(field, voxel))
+
+    sdf = outside_positive(vol.sdf)
     base = sdf
     if cfg.smooth_sigma > 0:  # a linear field (a flat wall) is kept; voxel-scale undulations are damped
-        base = blur_dense(sdf.reshape(-1, 1), vol.geom, gaussian_kernel(cfg.smooth_sigma)).view(sdf.shape)
-        base = torch.where(hull, base, base.clamp(min=voxel)).to(sdf.dtype)
+        table = torch.from_numpy(sdf).reshape(-1, 1)
+        base = outside_positive(blur_dense(table, vol.geom, gaussian_kernel(cfg.smooth_sigma)).view(sdf.shape).numpy())
     if cfg.fairing_tau <= 0:
-        return base.numpy()
-    base_np = base.numpy().astype(np.float64)
+        return base
+    base = base.astype(np.float64)
     window = 2 * cfg.fairing_radius + 1
     margin = cfg.fairing_margin * voxel
-    max_raise = np.maximum(ndimage.grey_dilation(np.maximum(-base_np, 0), size=window) - margin, 0)
-    max_lower = np.maximum(ndimage.grey_dilation(np.maximum(base_np, 0), size=window) - margin, 0)
-    faired = base_np + np.clip(thin_plate_fairing(sdf.numpy(), cfg.fairing_tau) - base_np, -max_lower, max_raise)
-    return np.where(vol.hull, faired, np.maximum(faired, voxel)).astype(np.float32)
+    max_raise = np.maximum(ndimage.grey_dilation(np.maximum(-base, 0), size=window) - margin, 0)
+    max_lower = np.maximum(ndimage.grey_dilation(np.maximum(base, 0), size=window) - margin, 0)
+    faired = base + np.clip(thin_plate_fairing(sdf, cfg.fairing_tau) - base, -max_lower, max_raise)
+    return outside_positive(faired).astype(np.float32)
 
 
 def marching_cubes(vol: SDFVolume, dst: GridGeometry, cfg: MeshConfig, source: Path) -> trimesh.Trimesh:
