@@ -160,6 +160,24 @@ def test_confidence_weights_reach_the_ray_weights(rendered, tmp_path):
     assert weight[n_train:].min() < 0.1 and weight[n_train:].max() == pytest.approx(0.5)  # edges weigh less
 
 
+def test_mask_coverage_band_keeps_a_half_transparent_interior_solid():
+    """With ``band`` the alpha is coverage only next to the outline of alpha > threshold: a disc whose inside is
+    0.7 opaque (3DGS on few real views) is a solid mask except for its rim, whose fractional values stay."""
+    from stages.gaussians.novel import coverage
+
+    yy, xx = np.mgrid[:32, :32] + 0.5
+    r = np.hypot(xx - 16, yy - 16)
+    alpha = np.clip(10.5 - r, 0, 1) * 0.7 + np.clip(10.5 - r, 0, 1) ** 2 * 0.3  # 0.7 in a ring near the rim, 1 inside
+    alpha[r < 4] = 0.7  # a half-transparent core
+    everywhere, near = coverage(alpha, 0.02), coverage(alpha, 0.02, 0.5, band=1)
+    assert np.allclose(everywhere[r < 4], 0.7)  # without the band the core would ask for a hole
+    assert np.all(near[r < 8] == 1.0) and np.all(near[r > 12] == 0.0)
+    mask = alpha > 0.5
+    rim = (mask & ~np.roll(mask, 1, 0)) | (mask & ~np.roll(mask, -1, 0))  # object pixels on the outline
+    assert rim.any() and np.allclose(near[rim], everywhere[rim])
+    assert np.array_equal(coverage(alpha, 0.02, 0.5, band=0), everywhere)
+
+
 def test_mask_coverage_writes_the_alpha_as_the_object_coverage(rendered, tmp_path):
     """With ``mask_coverage`` the renders' masks are the alpha (0 / 1 within the margin), so that FineSDF's edge rays
     train their outline pixels; without it alpha > threshold."""

@@ -141,9 +141,18 @@ def write_gray(path: Path, values: np.ndarray) -> None:
     write_image(path, (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
 
 
-def coverage(alpha: np.ndarray, margin: float) -> np.ndarray:
-    """[H, W] the rendered alpha as object coverage: 0 below ``margin``, 1 above ``1 - margin``, itself between."""
-    return np.where(alpha < margin, 0.0, np.where(alpha > 1 - margin, 1.0, alpha)).astype(np.float32)
+def coverage(alpha: np.ndarray, margin: float, threshold: float = 0.5, band: int = 0) -> np.ndarray:
+    """[H, W] the rendered alpha as object coverage: 0 below ``margin``, 1 above ``1 - margin``, itself between.
+
+    With ``band`` > 0 the alpha counts as coverage only within ``band`` pixels (a square window) of the outline of
+    ``alpha > threshold``; every other pixel is that mask's 0 or 1, so a half-transparent interior is not a hole."""
+    soft = np.where(alpha < margin, 0.0, np.where(alpha > 1 - margin, 1.0, alpha))
+    if band > 0:
+        mask = (alpha > threshold).astype(np.uint8)
+        kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+        outline = cv2.dilate(mask, kernel) != cv2.erode(mask, kernel)
+        soft = np.where(outline, soft, mask)
+    return soft.astype(np.float32)
 
 
 def run_render_novel_views(
@@ -159,7 +168,7 @@ def run_render_novel_views(
     """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
 
     Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, or the alpha as
-    coverage with ``mask_coverage``; if enabled),
+    coverage near its outline with ``mask_coverage``; if enabled),
     ``confidence/<name>.png`` (when a ``cfg.confidence_*`` term is on; ``cfg.confidence_depth`` compares with
     ``mesh``, the mesh the cycle started from), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
     copied from the source scene).
@@ -187,7 +196,8 @@ def run_render_novel_views(
         mask = r.alpha > cfg.alpha_threshold
         if cfg.write_masks:
             mask_path = out_dir / "masks" / f"{name}.png"
-            write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage) if cfg.mask_coverage else mask.astype(np.float32))
+            soft = coverage(r.alpha, cfg.mask_coverage, cfg.alpha_threshold, cfg.mask_coverage_band)
+            write_gray(mask_path, soft if cfg.mask_coverage else mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
             conf = confidence_map(r.view, r.rgb, r.alpha, r.depth, cfg, source.train_views, centre, rc, train_images)
