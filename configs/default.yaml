@@ -225,7 +225,7 @@ novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stage
   alpha_threshold: 0.5  # pixels with rendered alpha above this are object (masks/<name>.png with mask_coverage 0; the confidence terms' object pixels)
   write_masks: true     # also write masks/ (FineSDF can then use the rendered views with a mask loss)
   mask_coverage: 0.02   # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1 (bench/quality.py: 0.02 better in cycles 1 and 2, see the README)
-  mask_coverage_band: 1 # pixels: the alpha is coverage only within this many pixels of the outline of alpha > alpha_threshold, 0 / 1 elsewhere (a half-transparent interior, as 3DGS leaves on 5 real DTU views, is not a hole); 0 = everywhere
+  max_translucent: 0.25 # with mask_coverage > 0, a view whose render is see-through inside (more than this share of the pixels over 2 px inside its outline below 1 - mask_coverage) gets alpha > alpha_threshold (5 views: 0.42-0.53 on DTU scan24, <= 0.10 on the synthetic shapes); 1 = never
   # per-pixel confidence (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the terms on
   confidence_alpha: false  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)
   confidence_depth: 0.0  # > 0: weigh by exp(-(dz / this)^2 / 2), dz = 3DGS depth - the cycle's mesh depth (normalised units)

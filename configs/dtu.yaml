@@ -22,5 +22,3 @@ sparse:
   max_image_size: 800   # SIFT at half resolution: the epipolar matcher costs ~8 s per pair at full size on CPU
 evaluate:
   max_dist: 20.0        # DTU-style outlier cap in millimetres
-novel_views:
-  mask_coverage: 0.0    # the renders' masks thresholded (alpha > 0.5): on 5 real views the 3DGS is half-transparent inside the building, and as coverage that carves holes into the fine SDF (scan24, 1462fd7: mesh vs the source's masks IoU 0.961 vs 0.936, fine SDF held-out PSNR 21.03 vs 20.39 dB)

@@ -46,7 +46,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.mask_dilation": (0, None),
     "*.alpha_threshold": (0, 1),
     "novel_views.mask_coverage": (0, 0.5),
-    "novel_views.mask_coverage_band": (0, None),
+    "novel_views.max_translucent": (0, 1),
     "novel_views.confidence_depth": (0, None),  # 0 = off
     "novel_views.confidence_angle_deg": (0, 180),  # 0 = off
     "novel_views.confidence_photo": (0, None),  # 0 = off

@@ -160,42 +160,44 @@ def test_confidence_weights_reach_the_ray_weights(rendered, tmp_path):
     assert weight[n_train:].min() < 0.1 and weight[n_train:].max() == pytest.approx(0.5)  # edges weigh less
 
 
-def test_mask_coverage_band_keeps_a_half_transparent_interior_solid():
-    """With ``band`` the alpha is coverage only next to the outline of alpha > threshold: a disc whose inside is
-    0.7 opaque (3DGS on few real views) is a solid mask except for its rim, whose fractional values stay."""
-    from stages.gaussians.novel import coverage
+def test_interior_translucency_tells_a_see_through_render_from_a_soft_outline():
+    """An opaque disc with an anti-aliased rim is solid inside (0); the same disc at alpha 0.9 inside, as 3DGS
+    leaves it on a few real views, is see-through there (1); the rim alone never counts."""
+    from stages.gaussians.novel import interior_translucency
 
-    yy, xx = np.mgrid[:32, :32] + 0.5
-    r = np.hypot(xx - 16, yy - 16)
-    alpha = np.clip(10.5 - r, 0, 1) * 0.7 + np.clip(10.5 - r, 0, 1) ** 2 * 0.3  # 0.7 in a ring near the rim, 1 inside
-    alpha[r < 4] = 0.7  # a half-transparent core
-    everywhere, near = coverage(alpha, 0.02), coverage(alpha, 0.02, 0.5, band=1)
-    assert np.allclose(everywhere[r < 4], 0.7)  # without the band the core would ask for a hole
-    assert np.all(near[r < 8] == 1.0) and np.all(near[r > 12] == 0.0)
-    mask = alpha > 0.5
-    rim = (mask & ~np.roll(mask, 1, 0)) | (mask & ~np.roll(mask, -1, 0))  # object pixels on the outline
-    assert rim.any() and np.allclose(near[rim], everywhere[rim])
-    assert np.array_equal(coverage(alpha, 0.02, 0.5, band=0), everywhere)
+    yy, xx = np.mgrid[:48, :48] + 0.5
+    r = np.hypot(xx - 24, yy - 24)
+    solid = np.clip(15.5 - r, 0, 1)  # a 1-pixel soft rim
+    assert interior_translucency(solid, 0.5, 0.02) == 0.0
+    hazy = np.where(r < 12, 0.9, solid)
+    assert interior_translucency(hazy, 0.5, 0.02) > 0.6
+    assert interior_translucency(np.zeros((8, 8)), 0.5, 0.02) == 0.0  # nothing inside: nothing see-through
 
 
 def test_mask_coverage_writes_the_alpha_as_the_object_coverage(rendered, tmp_path):
     """With ``mask_coverage`` the renders' masks are the alpha (0 / 1 within the margin), so that FineSDF's edge rays
-    train their outline pixels; without it alpha > threshold."""
-    from stages.gaussians.novel import coverage
+    train their outline pixels; without it alpha > threshold; and a render that is see-through inside
+    (``max_translucent``: the test's few round Gaussians are) gets the thresholded mask even with it."""
+    from stages.gaussians.novel import coverage, interior_translucency
     from stages.scene.model import read_unit_gray
 
     alpha = np.array([0.0, 0.01, 0.3, 0.6, 0.99, 1.0], np.float32)
     assert np.allclose(coverage(alpha, 0.02), [0.0, 0.0, 0.3, 0.6, 1.0, 1.0])
     root, ply = rendered
-    masks = {}
-    for margin in (0.0, 0.02):
-        out = tmp_path / f"novel{margin}"
+    masks, thresholded = {}, {}
+    for name, margin, limit in (("hard", 0.0, 1.0), ("soft", 0.02, 1.0), ("guarded", 0.02, 0.25)):
+        out = tmp_path / name
         out.mkdir()
-        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, mask_coverage=margin)
-        run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg, out)
+        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, mask_coverage=margin, max_translucent=limit)
+        thresholded[name] = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg,
+                                                   out).thresholded_masks  # fmt: skip
         views = Scene.load(out).views
-        masks[margin] = [(v.load_coverage(), read_unit_gray(out / "alpha" / f"{v.name}.png", "alpha")) for v in views]
-    for (hard, a), (soft, _) in zip(masks[0.0], masks[0.02]):
+        masks[name] = [(v.load_coverage(), read_unit_gray(out / "alpha" / f"{v.name}.png", "alpha")) for v in views]
+    for (hard, a), (soft, _), (guarded, _) in zip(masks["hard"], masks["soft"], masks["guarded"]):
         assert set(np.unique(hard)) <= {0.0, 1.0} and np.array_equal(hard == 1, a > 0.5)
         fractional = (soft > 0) & (soft < 1)
         assert fractional.any() and np.allclose(soft[fractional], a[fractional], atol=1 / 255)
+        see_through = interior_translucency(a, 0.5, 0.02) > 0.25
+        assert np.array_equal(guarded, hard if see_through else soft)
+    n_see_through = sum(interior_translucency(a, 0.5, 0.02) > 0.25 for _, a in masks["hard"])
+    assert thresholded == {"hard": 0, "soft": 0, "guarded": n_see_through} and n_see_through > 0

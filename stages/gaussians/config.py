@@ -88,7 +88,7 @@ class NovelViewsConfig:
     alpha_threshold: float = 0.5  # pixels with rendered alpha above this are object (masks/<name>.png with mask_coverage 0; the confidence terms' object pixels)
     write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
     mask_coverage: float = 0.02  # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1 (bench/quality.py: 0.02 better in cycles 1 and 2, see the README)
-    mask_coverage_band: int = 1  # pixels: the alpha is coverage only within this many pixels of the outline of alpha > alpha_threshold, 0 / 1 elsewhere (a half-transparent interior, as 3DGS leaves on 5 real DTU views, is not a hole); 0 = everywhere
+    max_translucent: float = 0.25  # with mask_coverage > 0, a view whose render is see-through where it should be solid (more than this share of the pixels over 2 px inside the outline of alpha > alpha_threshold below 1 - mask_coverage) gets alpha > alpha_threshold instead: taken as coverage that alpha asks the fine SDF for holes (5 views: 0.42-0.53 per view on DTU scan24, 0.00-0.10 on the synthetic shapes); 1 = never
     # Per-pixel confidence of the renders (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the
     # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders; 5-view bench: the photo
     # term as configured makes 1 cycle / SDF-only 0.994x on average against 0.998x, see the README).

@@ -31,6 +31,7 @@ class NovelViewsResult:
     mean_alpha: float  # mean rendered opacity over all pixels
     mean_mask_fraction: float  # mean fraction of pixels with alpha above the threshold
     mean_confidence: Optional[float]  # mean per-pixel confidence (None when no confidence term is on)
+    thresholded_masks: int  # views whose masks are alpha > threshold although mask_coverage > 0 (see-through inside)
     wall_time_s: float  # seconds spent rendering
 
 
@@ -141,18 +142,17 @@ def write_gray(path: Path, values: np.ndarray) -> None:
     write_image(path, (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
 
 
-def coverage(alpha: np.ndarray, margin: float, threshold: float = 0.5, band: int = 0) -> np.ndarray:
-    """[H, W] the rendered alpha as object coverage: 0 below ``margin``, 1 above ``1 - margin``, itself between.
+def coverage(alpha: np.ndarray, margin: float) -> np.ndarray:
+    """[H, W] the rendered alpha as object coverage: 0 below ``margin``, 1 above ``1 - margin``, itself between."""
+    return np.where(alpha < margin, 0.0, np.where(alpha > 1 - margin, 1.0, alpha)).astype(np.float32)
 
-    With ``band`` > 0 the alpha counts as coverage only within ``band`` pixels (a square window) of the outline of
-    ``alpha > threshold``; every other pixel is that mask's 0 or 1, so a half-transparent interior is not a hole."""
-    soft = np.where(alpha < margin, 0.0, np.where(alpha > 1 - margin, 1.0, alpha))
-    if band > 0:
-        mask = (alpha > threshold).astype(np.uint8)
-        kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
-        outline = cv2.dilate(mask, kernel) != cv2.erode(mask, kernel)
-        soft = np.where(outline, soft, mask)
-    return soft.astype(np.float32)
+
+def interior_translucency(alpha: np.ndarray, threshold: float, margin: float, depth_px: float = 2.5) -> float:
+    """Share of the pixels of ``alpha > threshold`` more than ``depth_px`` inside its outline whose alpha is below
+    ``1 - margin`` (0 when there are none): how see-through the render is where it should be solid."""
+    mask = (alpha > threshold).astype(np.uint8)
+    deep = cv2.distanceTransform(mask, cv2.DIST_L2, 3) > depth_px
+    return float((alpha[deep] < 1 - margin).mean()) if deep.any() else 0.0
 
 
 def run_render_novel_views(
@@ -168,7 +168,7 @@ def run_render_novel_views(
     """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
 
     Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, or the alpha as
-    coverage near its outline with ``mask_coverage``; if enabled),
+    coverage with ``mask_coverage`` where the render is solid inside, ``max_translucent``; if enabled),
     ``confidence/<name>.png`` (when a ``cfg.confidence_*`` term is on; ``cfg.confidence_depth`` compares with
     ``mesh``, the mesh the cycle started from), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
     copied from the source scene).
@@ -187,7 +187,7 @@ def run_render_novel_views(
     train_images = [v.load_rgb() for v in source.train_views] if cfg.confidence_photo > 0 else None
     centre = source.bbox.mean(0)
     renders = render_gaussians(gaussians, views, source.background_rgb, device=device, backend=backend)
-    out_views, alphas, fractions, confidences = [], [], [], []
+    out_views, alphas, fractions, confidences, n_hard = [], [], [], [], 0
     for r in track(renders, total=len(views), desc="render novel views", progress=progress):
         name = r.view.name
         write_rgb(out_dir / "images" / f"{name}.png", r.rgb)
@@ -196,8 +196,10 @@ def run_render_novel_views(
         mask = r.alpha > cfg.alpha_threshold
         if cfg.write_masks:
             mask_path = out_dir / "masks" / f"{name}.png"
-            soft = coverage(r.alpha, cfg.mask_coverage, cfg.alpha_threshold, cfg.mask_coverage_band)
-            write_gray(mask_path, soft if cfg.mask_coverage else mask.astype(np.float32))
+            soft = cfg.mask_coverage > 0
+            if soft and interior_translucency(r.alpha, cfg.alpha_threshold, cfg.mask_coverage) > cfg.max_translucent:
+                soft, n_hard = False, n_hard + 1
+            write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage) if soft else mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
             conf = confidence_map(r.view, r.rgb, r.alpha, r.depth, cfg, source.train_views, centre, rc, train_images)
@@ -219,6 +221,10 @@ def run_render_novel_views(
         source=str(Path(gaussians)),
         format="novel_views",
     ).save(out_dir)
+    if n_hard:
+        logger.info("%d of %d renders are see-through inside (over %.0f%% of their interior below alpha %.2f): their "
+                    "masks are alpha > %.2f, not the alpha as coverage", n_hard, len(out_views),
+                    100 * cfg.max_translucent, 1 - cfg.mask_coverage, cfg.alpha_threshold)  # fmt: skip
     logger.info("rendered %d novel views, mean alpha %.3f%s", len(out_views), np.mean(alphas),
                 f", mean confidence {np.mean(confidences):.3f}" if confidences else "")
     return NovelViewsResult(
@@ -226,5 +232,6 @@ def run_render_novel_views(
         mean_alpha=float(np.mean(alphas)),
         mean_mask_fraction=float(np.mean(fractions)),
         mean_confidence=float(np.mean(confidences)) if confidences else None,
+        thresholded_masks=n_hard,
         wall_time_s=round(time.time() - t0, 2),
     )
