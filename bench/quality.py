@@ -100,8 +100,9 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# Surface quality vs ground truth and the visual hull (`bench/quality.py`)", "",
         f"Commit {meta['commit']}, {meta['date']}, config `{meta['config']}` {' '.join(meta['set'])}, "
-        f"{meta['machine']}. Chamfer = (accuracy + completeness) / 2 in world units; `vs_hull` = Chamfer / the "
-        "visual hull's at the same scene and views; F1 at 0.5 / 1 / 2 % of the GT bbox diagonal; nc = normal "
+        f"{meta['machine']}; {meta.get('packages') or 'packages not recorded'}. Chamfer = (accuracy + "
+        "completeness) / 2 in world units; `vs_hull` = Chamfer / the visual hull's at the same scene and views; "
+        "F1 at 0.5 / 1 / 2 % of the GT bbox diagonal; nc = normal "
         "consistency; psnr = held-out views (SDF renders for coarse / sdf_only, 3DGS renders for the cycles); "
         "seconds = wall time of the method's own stages (scene preparation excluded, shared stages counted in each "
         "method that uses them).", "",
