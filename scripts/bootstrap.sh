@@ -20,7 +20,7 @@ fi
 # three.js for the report's 3D viewer, into $VENV/share/surfacesplat/three (pinned, checked; a warning when unavailable).
 VENV="$VENV" bash scripts/fetch-three.sh
 stamp="$VENV/.surfacesplat-installed"
-if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then
+if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ] && [ "$stamp" -nt scripts/constraints.txt ]; then
     exit 0
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
@@ -29,6 +29,6 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
     echo "[bootstrap] installing torch==2.13.0 (CPU build)"
     "$VENV/bin/python" -m pip install -q "torch==2.13.0"
 fi
-echo "[bootstrap] installing the project (editable) and its dependencies"
-"$VENV/bin/python" -m pip install -q -e ".[test]"
+echo "[bootstrap] installing the project (editable) and its dependencies (versions of scripts/constraints.txt)"
+"$VENV/bin/python" -m pip install -q -c scripts/constraints.txt -e ".[test]"
 touch "$stamp"
