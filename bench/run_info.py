@@ -1,6 +1,6 @@
 """What every bench records beside its numbers: the commit it ran at (``+dirty`` when tracked files differ), when,
-and the versions of the numeric packages (unpinned: a fresh bootstrap may install others, and the same commit then
-trains a slightly different 3DGS)."""
+and the versions of torch and of the packages the bootstrap pins (another numeric stack trains slightly different
+grids and Gaussians from the same commit)."""
 from __future__ import annotations
 
 import subprocess
@@ -9,7 +9,13 @@ from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("torch", "numpy", "scipy", "scikit-image", "open3d", "trimesh", "opencv-python-headless", "pycolmap")
+CONSTRAINTS = ROOT / "scripts" / "constraints.txt"  # the bootstrap's pins (``name==version`` lines)
+
+
+def pinned_names() -> list[str]:
+    """torch and the package names of :data:`CONSTRAINTS` (torch alone when the file is missing)."""
+    lines = CONSTRAINTS.read_text().splitlines() if CONSTRAINTS.exists() else []
+    return ["torch"] + [line.split("==")[0].strip() for line in lines if "==" in line and not line.startswith("#")]
 
 
 def commit() -> str:
@@ -24,9 +30,9 @@ def commit() -> str:
 
 
 def packages() -> str:
-    """``"torch 2.13.0+cpu, numpy ..."``: the installed versions of :data:`PACKAGES` (missing ones left out)."""
+    """``"torch 2.13.0+cpu, h5py ..."``: the installed versions of :func:`pinned_names` (missing ones left out)."""
     found = []
-    for name in PACKAGES:
+    for name in pinned_names():
         try:
             found.append(f"{name} {metadata.version(name)}")
         except metadata.PackageNotFoundError:

@@ -196,9 +196,10 @@ def run_render_novel_views(
         mask = r.alpha > cfg.alpha_threshold
         if cfg.write_masks:
             mask_path = out_dir / "masks" / f"{name}.png"
-            soft = cfg.mask_coverage > 0
-            if soft and interior_translucency(r.alpha, cfg.alpha_threshold, cfg.mask_coverage) > cfg.max_translucent:
-                soft, n_hard = False, n_hard + 1
+            see_through = cfg.mask_coverage > 0 and (
+                interior_translucency(r.alpha, cfg.alpha_threshold, cfg.mask_coverage) > cfg.max_translucent)
+            n_hard += see_through
+            soft = cfg.mask_coverage > 0 and not see_through
             write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage) if soft else mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
