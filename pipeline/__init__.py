@@ -3,14 +3,11 @@
 ``luigi --module pipeline SurfaceSplatCycle --scene demo --local-scheduler`` finds every task here.
 """
 import logging
-import os
 from pathlib import Path
 
-# Busy-waiting OpenMP threads make torch ~15x slower on a shared 2-core machine (measured by bench/rasterizer.py);
-# must be set before torch is first imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import luigi.configuration
+
+import stages  # noqa: F401  (first of the computation: it sets OMP_WAIT_POLICY before torch loads)
 
 # Shipped Luigi settings (non-zero exit codes on failure, check_complete_on_run); a luigi.cfg of the user's wins.
 _CFG = str(Path(__file__).with_name("luigi.cfg"))
