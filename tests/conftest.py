@@ -1,5 +1,2 @@
 """Test-suite settings."""
-import os
-
-# Passive OpenMP waiting: busy-waiting threads slow torch down badly on a shared 2-core machine.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import stages  # noqa: F401  (first: it sets OMP_WAIT_POLICY=PASSIVE before any test module loads torch)

@@ -117,7 +117,7 @@ def test_central_scheduler_shows_progress(tmp_path):
 
 def test_stage_modules_load_torch_with_passive_openmp():
     """A bench or user script that imports a stage module (and torch with it) before ``pipeline`` still gets
-    OMP_WAIT_POLICY=PASSIVE when libgomp loads: busy-waiting threads made two side-by-side runs ~10x slower."""
+    OMP_WAIT_POLICY=PASSIVE when libgomp loads: busy-waiting threads made two side-by-side runs ~40x slower."""
     code = "import os, sys; import stages.report; assert 'torch' in sys.modules; print(os.environ['OMP_WAIT_POLICY'])"
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
