@@ -3,11 +3,13 @@ its dependants).
 
 A task's code is the source of its class (and of the classes it inherits from, up to ``StageTask``), the project
 functions the class refers to by name, and every ``stages`` module these import, followed transitively through the
-imports of those modules (static, from the AST: imports inside functions count).
-Computed once per process per class.
+imports of those modules (static, from the AST: imports inside functions count). What is hashed is the source as
+the interpreter reads it (:func:`code_text`): comments, docstrings and layout are left out, so editing them re-runs
+nothing. Computed once per process per class.
 """
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import inspect
@@ -20,6 +22,25 @@ from typing import Iterable
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("stages", "pipeline")  # project packages: their functions called by a task class are part of its code
 FOLLOWED = ("stages",)  # packages whose imports are followed (pipeline's task modules import every stage lazily)
+
+
+@functools.lru_cache(maxsize=None)
+def code_text(source: str) -> str:
+    """``source`` without its comments, docstrings and layout: the parsed tree written back (``ast.unparse``).
+
+    Two sources that differ only in those give the same text; any change to a statement, a name or a constant
+    changes it. Text that does not parse is returned as it is (the import fails at run time anyway).
+    """
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return source
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(getattr(first.value, "value", None), str):  # a docstring
+                node.body = node.body[1:] or [ast.Pass()]
+    return ast.unparse(tree)
 
 
 def module_file(name: str) -> Path | None:
@@ -120,8 +141,8 @@ def code_fingerprint(cls: type, stop: type) -> str:
     texts, modules = _task_code(cls, stop)
     h = hashlib.sha256()
     for text in texts:
-        h.update(text.encode())
+        h.update(code_text(text).encode())
     for name in sorted(modules):
         path = module_file(name)
-        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")  # type: ignore[union-attr]
+        h.update(name.encode() + b"\0" + code_text(path.read_text()).encode() + b"\0")  # type: ignore[union-attr]
     return h.hexdigest()[:16]

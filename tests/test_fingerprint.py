@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import shutil
+from typing import Callable
 
 import pytest
 
@@ -37,19 +38,39 @@ def fresh_caches():
         cache.cache_clear()
 
 
+def fingerprints_with_edit(tmp_path, monkeypatch, module: str, edit: Callable[[str], str]) -> dict[str, str]:
+    """Every stage's code fingerprint with ``module``'s source replaced by ``edit(source)``."""
+    edited = tmp_path / "edited.py"
+    shutil.copy(fp.module_file(module), edited)
+    edited.write_text(edit(edited.read_text()))
+    original = fp.module_file
+    monkeypatch.setattr(fp, "module_file", lambda name: edited if name == module else original(name))
+    fp.code_fingerprint.cache_clear()  # what the file says is read again; which modules import which is unchanged
+    return {name: fp.code_fingerprint(cls, StageTask) for name, cls in TASKS.items()}
+
+
 def test_editing_a_module_changes_exactly_its_readers_fingerprints(tmp_path, monkeypatch, fresh_caches):
     before = {name: fp.code_fingerprint(cls, StageTask) for name, cls in TASKS.items()}
-    edited = tmp_path / "mesh.py"
-    shutil.copy(fp.module_file("stages.sdf.mesh"), edited)
-    edited.write_text(edited.read_text() + "\n# an edit\n")
-    original = fp.module_file
-    monkeypatch.setattr(fp, "module_file", lambda name: edited if name == "stages.sdf.mesh" else original(name))
-    fp.code_fingerprint.cache_clear()  # what the file says is read again; which modules import which is unchanged
-    after = {name: fp.code_fingerprint(cls, StageTask) for name, cls in TASKS.items()}
+    after = fingerprints_with_edit(tmp_path, monkeypatch, "stages.sdf.mesh", lambda src: src + "\n_EDIT = 1\n")
     changed = {name for name in TASKS if before[name] != after[name]}
     assert changed == readers("stages.sdf.mesh")
     assert {"ExtractMesh", "FineSDF", "VisualHull"} <= changed
     assert not changed & {"PrepareScene", "CoarseSDF", "TrainGaussians", "SparsePoints"}
+
+
+def reworded(source: str) -> str:
+    """``source`` with another module docstring, comments and blank lines: nothing the interpreter runs."""
+    _, doc, rest = source.split('"""', 2)
+    return f'"""Reworded. {doc}"""\n\n# a comment\n' + rest.replace("\n\n", "\n\n\n", 3) + "\n# the end\n"
+
+
+def test_comments_docstrings_and_layout_change_no_fingerprint(tmp_path, monkeypatch, fresh_caches):
+    before = {name: fp.code_fingerprint(cls, StageTask) for name, cls in TASKS.items()}
+    assert fingerprints_with_edit(tmp_path, monkeypatch, "stages.sdf.mesh", reworded) == before
+    same = ("def f(x):\n    '''Doc.'''\n    return x  # c\n", "def f(x):\n\n    return x\n")
+    assert fp.code_text(same[0]) == fp.code_text(same[1])
+    assert fp.code_text("def f(x):\n    return x\n") != fp.code_text("def f(x):\n    return -x\n")
+    assert fp.code_text("x = 'a'  # c\n") != fp.code_text("x = 'b'\n")  # strings that are values count
 
 
 def test_signature_carries_the_code_fingerprint(tmp_path):
