@@ -51,13 +51,10 @@ COLUMNS = [
 ]
 
 
-def signed_distance(scene: Any, points: np.ndarray) -> np.ndarray:
-    """[N] signed distance (negative inside) of ``points`` [N, 3] to the scene's ground-truth mesh (normalised)."""
+def signed_distance(rc: Any, points: np.ndarray) -> np.ndarray:
+    """[N] signed distance (negative inside) of ``points`` [N, 3] to the mesh of the raycasting scene ``rc``."""
     import open3d as o3d
 
-    from stages.meshfile import load_mesh, raycasting_scene
-
-    rc = raycasting_scene(load_mesh(scene.gt_mesh))
     return rc.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
@@ -68,12 +65,11 @@ def near_median(d: np.ndarray, band: float) -> float:
 
 def measure(cycle: Any, fine: Any) -> dict[str, float]:
     """The row of one scene: ``cycle`` is a one-cycle Evaluate task, ``fine`` the SDF-only one (both complete)."""
-    import trimesh
-
     from pipeline.cli import walk
     from stages.gaussians.confidence import mesh_depth
     from stages.gaussians.novel import render_gaussians
     from stages.gaussians.ply import read_ply
+    from stages.gaussians.train import load_init_points
     from stages.meshfile import load_mesh, raycasting_scene
     from stages.scene.model import Scene
 
@@ -84,22 +80,21 @@ def measure(cycle: Any, fine: Any) -> dict[str, float]:
     band = 0.1  # normalised units: centres farther from the truth are background points, not the surface's
     row: dict[str, float] = {}
 
-    init = np.asarray(trimesh.load(samples.folder.root / "init_points.ply").vertices)
+    rc_true = raycasting_scene(load_mesh(scene.gt_mesh))
+    init, _ = load_init_points(samples.folder.root / "init_points.ply")
     model = read_ply(gaussians.folder.root / "gaussians.ply")
-    centres = model.means.detach().numpy()
-    trained = signed_distance(scene, centres)
-    row["init_sd"] = scale * near_median(signed_distance(scene, init), band)
+    trained = signed_distance(rc_true, model.means.detach().numpy())
+    row["init_sd"] = scale * near_median(signed_distance(rc_true, init), band)
     row["trained_sd"] = scale * near_median(trained, band)
     row["trained_inside"] = float(np.mean(trained[np.abs(trained) < band] < 0))
     row["min_scale"] = scale * float(np.median(model.scales.detach().numpy().min(axis=1)))
 
-    rc_true = raycasting_scene(load_mesh(scene.gt_mesh))
     rc_coarse = raycasting_scene(load_mesh(samples.upstream()["mesh"].folder.root / "mesh.ply"))
     rc_fine = raycasting_scene(load_mesh(fine.upstream()["mesh"].folder.root / "mesh.ply"))
     views = Scene.load(novel.folder.root).views
     err: dict[str, list[np.ndarray]] = {"3dgs": [], "3dgs_signed": [], "coarse": [], "fine": []}
     counts = dict.fromkeys(["i3", "u3", "ic", "uc", "m3", "mc", "truth"], 0)
-    for r in render_gaussians(gaussians.folder.root / "gaussians.ply", views, scene.background_rgb):
+    for r in render_gaussians(model, views, scene.background_rgb):
         z_true, z_coarse, z_fine = (mesh_depth(rc, r.view) for rc in (rc_true, rc_coarse, rc_fine))
         seen, coarse, splat = np.isfinite(z_true), np.isfinite(z_coarse), r.alpha > 0.5
         both = seen & coarse & np.isfinite(z_fine) & splat
