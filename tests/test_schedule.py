@@ -47,8 +47,8 @@ def test_schedule_scales_with_the_run_and_zero_turns_a_step_off() -> None:
 @pytest.mark.parametrize(
     "preset, want",
     [
-        # 600 steps: as dense as the hand-set schedule it replaces (SH every 100, densify 50..300 every 25, reset 250)
-        ("configs/demo.yaml", GaussianSchedule(86, 43, 300, 25, 257)),
+        # 1500 steps: graphdeco's fractions, densifying every 63 steps (6 passes over the demo's 10 views)
+        ("configs/demo.yaml", GaussianSchedule(214, 107, 750, 63, 643)),
         ("configs/tiny.yaml", GaussianSchedule(10, 5, 25, 5, 0)),
         ("configs/neusg.yaml", GaussianSchedule(1000, 500, 15000, 100, 3000)),  # graphdeco's 30k schedule
     ],
