@@ -24,7 +24,7 @@ sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)
 gaussians:              # graphdeco's schedule, as fractions of the run, at 1500 steps (<= 4 min on 2 cores)
   iterations: 1500      # instead of 7000: SH +1 every 214 steps, densify 107..750, one opacity reset at 643 (600 steps: 1 cycle / SDF-only 0.989x at 10 views, 1500: 0.977x, README)
-  densify_every_frac: 0.0416667  # every 63 steps (600 steps: 25, not the default's 9: 2.5 passes over the 10 views per densification)
+  densify_every_frac: 0.0416667  # every 63 steps (the default's 21: the same meshes, 3DGS slower and up to 0.3 dB worse, README)
   max_gaussians: 20000  # cap on the model size (CPU budget)
 expand_poses: {}
 novel_views: {}
