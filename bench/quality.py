@@ -9,7 +9,9 @@ Methods (each one Evaluate task through the pipeline, so the cache makes a rerun
 ``visual_hull``, ``coarse`` (the coarse SDF's cleaned mesh), ``sdf_only`` (coarse + fine SDF on the training views),
 ``surfacesplat_1`` / ``surfacesplat_2`` (cycles), ``gaussians_only`` (3DGS from the sparse points, TSDF mesh) and
 ``fine_from_truth`` (a diagnostic, not run by default: the fine SDF started from the ground-truth mesh's signed
-distance, one coarse step; how far training moves the truth, apart from what the start gets wrong).
+distance, one coarse step at a learning rate of 1e-9, so that Adam's first step, which moves every entry a ray reads
+by about ``lr`` whatever its gradient, leaves the truth where it is; how far training moves the truth, apart from what
+the start gets wrong).
 
 Per row: Chamfer (mean of accuracy and completeness, world units), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
 diagonal, normal consistency, held-out PSNR of the method's renders, the Chamfer ratio to the visual hull, and the
@@ -42,7 +44,7 @@ METHODS: dict[str, tuple[str, int, str]] = {
     "visual_hull": ("visual_hull", 1, ""),
     "coarse": ("coarse_sdf", 1, ""),
     "sdf_only": ("sdf_only", 1, ""),
-    "fine_from_truth": ("sdf_only", 1, "coarse_sdf.init=ground_truth coarse_sdf.iterations=1"),
+    "fine_from_truth": ("sdf_only", 1, "coarse_sdf.init=ground_truth coarse_sdf.iterations=1 coarse_sdf.lr_sdf=1e-9"),
     "surfacesplat_1": ("surfacesplat", 1, ""),
     "surfacesplat_2": ("surfacesplat", 2, ""),
     "gaussians_only": ("gaussians_only", 1, "sample_points.init=colmap"),
