@@ -14,7 +14,8 @@ by about ``lr`` whatever its gradient, leaves the truth where it is; how far tra
 the start gets wrong).
 
 Per row: Chamfer (mean of accuracy and completeness, world units), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
-diagonal, normal consistency, held-out PSNR of the method's renders, the Chamfer ratio to the visual hull, and the
+diagonal, normal consistency, roughness (the RMS of the bumps narrower than ~10 % of that diagonal where the truth
+is smooth, world units: ``stages/evaluate/mesh_metrics.roughness``), held-out PSNR of the method's renders, the Chamfer ratio to the visual hull, and the
 wall time of the method's own stages. One picture per scene and view count (every mesh from the report's 4 preview
 directions, ground truth first) goes to ``bench/results/quality/``. Writes ``bench/results/quality.md`` and
 ``.json`` with the commit it ran at; rows of other scenes / view counts / methods already in the JSON are kept.
@@ -49,7 +50,7 @@ METHODS: dict[str, tuple[str, int, str]] = {
     "surfacesplat_2": ("surfacesplat", 2, ""),
     "gaussians_only": ("gaussians_only", 1, "sample_points.init=colmap"),
 }
-COLUMNS = ["chamfer", "vs_hull", "f1_0.5", "f1_1", "f1_2", "nc", "psnr", "seconds"]
+COLUMNS = ["chamfer", "vs_hull", "f1_0.5", "f1_1", "f1_2", "nc", "rough", "psnr", "seconds"]
 
 
 def scene_args(name: str, views: int) -> tuple[str, list[str]]:
@@ -88,6 +89,7 @@ def metrics_row(task: Any) -> dict[str, Optional[float]]:
         "f1_1": f1.get(0.01),
         "f1_2": f1.get(0.02),
         "nc": mesh.get("normal_consistency"),
+        "rough": mesh.get("roughness"),
         "psnr": images.get("psnr"),
     }
 
@@ -105,7 +107,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         f"{meta['machine']}; {meta.get('packages') or 'packages not recorded'}. Chamfer = (accuracy + "
         "completeness) / 2 in world units; `vs_hull` = Chamfer / the visual hull's at the same scene and views; "
         "F1 at 0.5 / 1 / 2 % of the GT bbox diagonal; nc = normal "
-        "consistency; psnr = held-out views (SDF renders for coarse / sdf_only, 3DGS renders for the cycles); "
+        "consistency; rough = RMS of the bumps narrower than ~10 % of the GT bbox diagonal on the truth's smooth "
+        "parts (world units; the mesh's offset from the truth less its mean within 5 % of the diagonal); psnr = held-out views (SDF renders for coarse / sdf_only, 3DGS renders for the cycles); "
         "seconds = wall time of the method's own stages (scene preparation excluded, shared stages counted in each "
         "method that uses them).", "",
     ]  # fmt: skip

@@ -77,6 +77,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "expand_poses.parallax_deg": (0, 90),
     "expand_poses.max_elevation_deg": (0, 90),
     "evaluate.n_samples": (1, None),
+    "evaluate.roughness_points": (2, None),
     "tsdf.n_interpolated": (0, None),
     "cycle.cycles": (1, None),
     "cluster.cpus": (1, None),
@@ -86,7 +87,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
 POSITIVE = ("*.lr*", "*.step_ratio", "*.inv_s_*", "demo.focal", "demo.radius", "tsdf.voxel_length", "tsdf.sdf_trunc",
             "*.position_lr_*", "*.feature_lr", "*.opacity_lr", "*.scaling_lr", "*.rotation_lr", "*.percent_dense",
             "*.gaussian_*_lr*", "fine_sdf.extra_rays", "visual_hull.truncation", "cluster.poll_seconds",
-            "evaluate.thresholds_*")
+            "evaluate.thresholds_*", "evaluate.roughness_radius_rel")
 DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 TOP_LEVEL: dict[str, Any] = {"device": str, "threads": int}  # keys outside sections
 

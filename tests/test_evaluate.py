@@ -12,7 +12,7 @@ import trimesh
 from stages.common import InputError
 from stages.evaluate import EvaluateConfig, run_evaluate
 from stages.evaluate.image_metrics import psnr, psnr_foreground, ssim
-from stages.evaluate.mesh_metrics import mesh_metrics, point_metrics, sample_surface
+from stages.evaluate.mesh_metrics import mesh_metrics, point_metrics, roughness, sample_surface
 from stages.scene.model import Scene, View
 
 SPHERE = trimesh.creation.icosphere(subdivisions=5)  # faceting error ~1e-3 of the radius
@@ -49,6 +49,43 @@ def test_sphere_against_scaled_sphere(r):
     assert above["f1"] == 1.0
     assert above["relative"] is None and m["gt_diagonal"] == pytest.approx(2 * np.sqrt(3), rel=0.01)
     assert m["normal_consistency"] > 0.999  # concentric spheres share their normals
+
+
+def unit_sphere_samples(n: int, seed: int) -> np.ndarray:
+    """[n, 3] uniform points on the unit sphere (= their normals)."""
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def radial(points: np.ndarray, wavelength: float, amplitude: float) -> np.ndarray:
+    """The points moved along their normal by a 3D cosine lattice of this wavelength (RMS ~0.35 amplitude)."""
+    k = 2 * np.pi / wavelength
+    bump = amplitude * np.cos(k * points[:, 0]) * np.cos(k * points[:, 1]) * np.cos(k * points[:, 2])
+    return points * (1 + bump)[:, None]
+
+
+def test_roughness_sees_bumps_not_offsets_or_waves():
+    gt = unit_sphere_samples(200000, 0)
+    pred = unit_sphere_samples(100000, 1)
+    a, radius, match = 0.01, 0.15, 0.05
+    rough = lambda p: roughness(p, gt, gt, radius, match, 20000, 0)  # noqa: E731
+    flat, share = rough(pred)
+    assert flat < 0.05 * a and share > 0.95  # the same sphere: only the sample spacing along the normal
+    assert rough(pred * 1.02)[0] < 0.1 * a  # a smooth surface 0.02 off is not rough (Chamfer would see it)
+    bumped = radial(pred, 0.1, a)
+    bumpy = rough(bumped)[0]  # bumps 2/3 of the radius across: nearly all high-pass
+    lattice_rms = float(np.sqrt(np.mean((np.linalg.norm(bumped, axis=1) - 1) ** 2)))
+    assert 0.7 * lattice_rms < bumpy < 1.1 * lattice_rms
+    assert rough(radial(pred, 2.0, a))[0] < 0.2 * bumpy  # waves 13x the radius across: low-pass, not counted
+    far, share = rough(pred * 1.1)  # further from the truth than ``match``: nothing counts
+    assert far is None and share == 0.0
+
+
+def test_roughness_skips_creases():
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    m = mesh_metrics(box, box, 50000, (0.01,), roughness_radius_rel=0.05)
+    assert m["roughness"] < 1e-6  # faces are planes: offsets 0
+    assert 0.6 < m["roughness_share"] < 0.95  # points within the radius of an edge (not smooth) do not count
 
 
 def test_world_units_and_relative_thresholds():

@@ -1,4 +1,5 @@
-"""Surface metrics of a mesh against the ground truth: accuracy, completeness, Chamfer, F-score, normal consistency."""
+"""Surface metrics of a mesh against the ground truth: accuracy, completeness, Chamfer, F-score, normal consistency,
+roughness (the voxel-scale bumps on the parts where the ground truth is smooth)."""
 from __future__ import annotations
 
 from typing import Optional
@@ -49,6 +50,63 @@ def capped_mean(dist: np.ndarray, max_dist: float) -> float:
     """Mean distance, leaving out those above ``max_dist`` when it is positive (DTU evaluation script)."""
     kept = dist[dist < max_dist] if max_dist > 0 else dist
     return float(kept.mean()) if len(kept) else float(max_dist)
+
+
+# Roughness: a GT point is smooth where the largest eigenvalue of the covariance of its neighbours' unit normals
+# exceeds this (1 on a plane; 0.99 on a cylinder of 7 times the radius; 0.5 across a right-angled crease).
+FLATNESS = 0.95
+NEIGHBOURS = 64  # at most this many neighbours (within the radius) in the local means of the roughness
+MIN_ROUGHNESS_POINTS = 100  # fewer counted samples than this: no roughness
+
+
+def local_mean(points: np.ndarray, values: np.ndarray, radius: float, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of ``values`` [M, D] over the ``valid`` [M] neighbours of each point [M, 3] within ``radius`` (at most
+    NEIGHBOURS of them, the point itself included), and their count [M]."""
+    dist, idx = cKDTree(points).query(points, k=min(NEIGHBOURS, len(points)), distance_upper_bound=radius, workers=-1)
+    idx = np.where(np.isfinite(dist), idx, 0)  # [M, K]
+    use = np.isfinite(dist) & valid[idx]
+    count = use.sum(1)
+    total = np.einsum("mk,mkd->md", use.astype(values.dtype), values[idx])
+    return total / np.maximum(count, 1)[:, None], count
+
+
+def roughness(
+    pred: np.ndarray, gt: np.ndarray, gt_normals: np.ndarray, radius: float, match: float, n_points: int, seed: int
+) -> tuple[Optional[float], float]:
+    """RMS of the high-pass part of the predicted surface's offset from the ground truth, where the truth is smooth.
+
+    A predicted sample's offset is its distance from the nearest GT sample along that sample's normal (signed). The
+    mean offset of the predicted samples within ``radius`` (a wall that is misplaced but smooth) is subtracted, so
+    what is left are bumps narrower than about twice ``radius``. A sample counts when it lies within ``match`` of the
+    truth (a surface that was found, not the truth's missing parts) and the truth around its nearest GT sample is
+    smooth (FLATNESS within ``radius``), so rounded creases and thin parts do not count as bumps.
+
+    Args:
+        pred: [N, 3] samples of the predicted surface.
+        gt: [M, 3] samples of the ground truth; ``gt_normals`` [M, 3] their unit normals (consistently oriented).
+        radius: the local means' radius (units of the points).
+        match: largest distance to the truth of a counted sample.
+        n_points: samples of each surface drawn (at random) for the local means.
+        seed: seed of that draw.
+
+    Returns:
+        the roughness (None below MIN_ROUGHNESS_POINTS counted samples) and the share of the drawn predicted samples
+        that count.
+    """
+    rng = np.random.default_rng(seed)
+    g = rng.choice(len(gt), min(n_points, len(gt)), replace=False)
+    q = pred[rng.choice(len(pred), min(n_points, len(pred)), replace=False)]  # [P, 3]
+    outer = (gt_normals[g, :, None] * gt_normals[g, None, :]).reshape(-1, 9)
+    cov, _ = local_mean(gt[g], outer, radius, np.ones(len(g), bool))
+    smooth = np.linalg.eigvalsh(cov.reshape(-1, 3, 3))[:, -1] > FLATNESS  # [G]
+    dist, j = nearest(q, gt)
+    offset = np.einsum("pi,pi->p", q - gt[j], gt_normals[j])  # [P]
+    counted = (dist < match) & smooth[nearest(q, gt[g])[1]]
+    low, count = local_mean(q, offset[:, None], radius, counted)
+    counted &= count >= 8  # enough counted neighbours for a local mean
+    if counted.sum() < MIN_ROUGHNESS_POINTS:
+        return None, float(counted.mean())
+    return float(np.sqrt(np.mean((offset - low[:, 0])[counted] ** 2))), float(counted.mean())
 
 
 def point_metrics(
@@ -102,6 +160,8 @@ def mesh_metrics(
     crop_bounds: Optional[np.ndarray] = None,
     max_dist: float = 0.0,
     seed: int = 0,
+    roughness_radius_rel: float = 0.05,
+    roughness_points: int = 20000,
 ) -> Optional[dict]:
     """Metrics of a predicted mesh against the ground truth, both given in normalised coordinates.
 
@@ -114,10 +174,14 @@ def mesh_metrics(
         crop_bounds: [2, 3] box in normalised coordinates both surfaces are cut to (None = no crop).
         max_dist: outlier cap of the means in world units (0 = none).
         seed: sampling seed.
+        roughness_radius_rel: radius of :func:`roughness`'s local means, a fraction of the GT bbox diagonal.
+        roughness_points: samples of each surface :func:`roughness` uses.
 
     Returns:
-        the metrics of ``point_metrics`` plus ``gt_diagonal`` and the relative threshold of each F-score entry, or
-        None when the prediction has no surface inside the crop box.
+        the metrics of ``point_metrics`` plus ``gt_diagonal``, the relative threshold of each F-score entry,
+        ``roughness`` (world units; samples within the largest F-score threshold of the truth, else 2 % of
+        the diagonal, count) and
+        ``roughness_share``, or None when the prediction has no surface inside the crop box.
     """
     p, pn = sample_surface(pred, n_samples, seed, crop_bounds)
     g, gn = sample_surface(gt, n_samples, seed + 1, crop_bounds)
@@ -132,4 +196,7 @@ def mesh_metrics(
     for entry, rel in zip(out["fscore"], relative):
         entry["relative"] = rel
     out["gt_diagonal"] = diagonal
+    out["roughness"], out["roughness_share"] = roughness(
+        p, g, gn, roughness_radius_rel * diagonal, max(thresholds, default=0.02 * diagonal), roughness_points, seed
+    )
     return out

@@ -4,6 +4,7 @@ Writes ``metrics.json``::
 
     {"scene": ..., "units": "world",
      "mesh": {"accuracy", "completeness", "chamfer", "chamfer_sum", "normal_consistency", "gt_diagonal",
+              "roughness", "roughness_share",
               "fscore": [{"threshold", "relative", "precision", "recall", "f1"}, ...]} | null,
      "images": {"mean": {"psnr", "psnr_f", "ssim", "lpips"}, "views": {<name>: {...}, ...}, "missing": [...]} | null}
 
@@ -37,6 +38,7 @@ class EvaluateResult:
     accuracy: Optional[float] = None  # mean distance predicted -> GT surface
     completeness: Optional[float] = None  # mean distance GT -> predicted surface
     normal_consistency: Optional[float] = None  # mean |n_pred . n_gt| of nearest neighbours
+    roughness: Optional[float] = None  # RMS of the bumps on the truth's smooth parts (mesh_metrics.roughness)
     thresholds: list[float] = field(default_factory=list)  # F-score thresholds (world units)
     f1: list[float] = field(default_factory=list)  # F-score at each threshold
     psnr: Optional[float] = None  # mean over held-out views (dB)
@@ -59,6 +61,7 @@ def evaluate_mesh(scene: Scene, mesh_path: Path, cfg: EvaluateConfig) -> Optiona
     out = mesh_metrics(
         pred, gt, cfg.n_samples, cfg.thresholds_rel, cfg.thresholds_abs,
         transform=scene.to_world, crop_bounds=crop, max_dist=cfg.max_dist, seed=cfg.seed,
+        roughness_radius_rel=cfg.roughness_radius_rel, roughness_points=cfg.roughness_points,
     )
     if out is None:
         raise InputError(mesh_path, "no surface inside the object bounds")
@@ -136,7 +139,7 @@ def run_evaluate(
 
     result = EvaluateResult()
     if mesh_part is not None:
-        for key in ("chamfer", "chamfer_sum", "accuracy", "completeness", "normal_consistency"):
+        for key in ("chamfer", "chamfer_sum", "accuracy", "completeness", "normal_consistency", "roughness"):
             setattr(result, key, mesh_part[key])
         result.thresholds = [e["threshold"] for e in mesh_part["fscore"]]
         result.f1 = [e["f1"] for e in mesh_part["fscore"]]
