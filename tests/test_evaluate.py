@@ -79,6 +79,7 @@ def test_roughness_sees_bumps_not_offsets_or_waves():
     assert rough(radial(pred, 2.0, a))[0] < 0.2 * bumpy  # waves 13x the radius across: low-pass, not counted
     far, share = rough(pred * 1.1)  # further from the truth than ``match``: nothing counts
     assert far is None and share == 0.0
+    assert rough(pred[:3]) == (None, 0.0)  # too few samples for local means
 
 
 def test_roughness_skips_creases():

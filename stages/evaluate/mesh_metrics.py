@@ -93,6 +93,8 @@ def roughness(
         the roughness (None below MIN_ROUGHNESS_POINTS counted samples) and the share of the drawn predicted samples
         that count.
     """
+    if min(len(pred), len(gt)) < MIN_ROUGHNESS_POINTS:
+        return None, 0.0
     rng = np.random.default_rng(seed)
     g = rng.choice(len(gt), min(n_points, len(gt)), replace=False)
     q = pred[rng.choice(len(pred), min(n_points, len(pred)), replace=False)]  # [P, 3]
