@@ -15,10 +15,11 @@ the start gets wrong).
 
 Per row: Chamfer (mean of accuracy and completeness, world units), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
 diagonal, normal consistency, roughness (the RMS of the bumps narrower than ~10 % of that diagonal where the truth
-is smooth, world units: ``stages/evaluate/mesh_metrics.roughness``), held-out PSNR of the method's renders, the Chamfer ratio to the visual hull, and the
-wall time of the method's own stages. One picture per scene and view count (every mesh from the report's 4 preview
-directions, ground truth first) goes to ``bench/results/quality/``. Writes ``bench/results/quality.md`` and
-``.json`` with the commit it ran at; rows of other scenes / view counts / methods already in the JSON are kept.
+is smooth, world units: ``stages/evaluate/mesh_metrics.roughness``), held-out PSNR of the method's renders, the
+Chamfer ratio to the visual hull, and the wall time of the method's own stages. One picture per scene and view
+count (every mesh from the report's 4 preview directions, ground truth first) goes to ``bench/results/quality/``.
+Writes ``bench/results/quality.md`` and ``.json`` with the commit it ran at; rows of other scenes / view counts /
+methods already in the JSON are kept.
 """
 from __future__ import annotations
 
@@ -108,7 +109,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "completeness) / 2 in world units; `vs_hull` = Chamfer / the visual hull's at the same scene and views; "
         "F1 at 0.5 / 1 / 2 % of the GT bbox diagonal; nc = normal "
         "consistency; rough = RMS of the bumps narrower than ~10 % of the GT bbox diagonal on the truth's smooth "
-        "parts (world units; the mesh's offset from the truth less its mean within 5 % of the diagonal); psnr = held-out views (SDF renders for coarse / sdf_only, 3DGS renders for the cycles); "
+        "parts (world units; the mesh's offset from the truth less its mean within 5 % of the diagonal); "
+        "psnr = held-out views (SDF renders for coarse / sdf_only, 3DGS renders for the cycles); "
         "seconds = wall time of the method's own stages (scene preparation excluded, shared stages counted in each "
         "method that uses them).", "",
     ]  # fmt: skip

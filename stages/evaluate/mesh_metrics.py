@@ -53,13 +53,16 @@ def capped_mean(dist: np.ndarray, max_dist: float) -> float:
 
 
 # Roughness: a GT point is smooth where the largest eigenvalue of the covariance of its neighbours' unit normals
-# exceeds this (1 on a plane; 0.99 on a cylinder of 7 times the radius; 0.5 across a right-angled crease).
+# exceeds this (1 on a plane; about 0.99 on a cylinder 7 times wider than the neighbourhood; 0.5 across a
+# right-angled crease).
 FLATNESS = 0.95
 NEIGHBOURS = 64  # at most this many neighbours (within the radius) in the local means of the roughness
 MIN_ROUGHNESS_POINTS = 100  # fewer counted samples than this: no roughness
 
 
-def local_mean(points: np.ndarray, values: np.ndarray, radius: float, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def local_mean(
+    points: np.ndarray, values: np.ndarray, radius: float, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean of ``values`` [M, D] over the ``valid`` [M] neighbours of each point [M, 3] within ``radius`` (at most
     NEIGHBOURS of them, the point itself included), and their count [M]."""
     dist, idx = cKDTree(points).query(points, k=min(NEIGHBOURS, len(points)), distance_upper_bound=radius, workers=-1)
@@ -181,9 +184,9 @@ def mesh_metrics(
 
     Returns:
         the metrics of ``point_metrics`` plus ``gt_diagonal``, the relative threshold of each F-score entry,
-        ``roughness`` (world units; samples within the largest F-score threshold of the truth, else 2 % of
-        the diagonal, count) and
-        ``roughness_share``, or None when the prediction has no surface inside the crop box.
+        ``roughness`` and ``roughness_share`` (:func:`roughness`, world units; the samples within the largest F-score
+        threshold of the truth count, or within 2 % of the diagonal without thresholds), or None when the prediction
+        has no surface inside the crop box.
     """
     p, pn = sample_surface(pred, n_samples, seed, crop_bounds)
     g, gn = sample_surface(gt, n_samples, seed + 1, crop_bounds)
