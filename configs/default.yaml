@@ -172,7 +172,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   resolution_start: 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
   resolution: 256        # final grid resolution after progressive upsampling
   upsample_at_frac: [0.75]  # fractions of the run at which the grid is upsampled (geometric steps to `resolution`; 20k: 15000)
-  position_freqs: 6      # positional-encoding frequencies of the position for the first (geometry) colour net
+  position_freqs: null   # positional-encoding frequencies of the position for the first (geometry) colour net; null = one per octave of the final grid, floor(log2(resolution)) - 2 (4 at 96^3, 6 at 256^3)
   geo_rgb_weight: 1.0    # weight of the RGB loss on the first colour net's output (the second gets 1)
   extra_weight: 1.0      # loss weight of the rays of the extra (3DGS-rendered) views
   extra_rays: 0.5        # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views

@@ -18,7 +18,6 @@ fine_sdf:
   upsample_at_frac: [0.6]  # one progressive upsampling step, at 300
   iterations: 500       # instead of 20k
   batch_rays: 1024      # instead of 8192
-  position_freqs: 4     # smaller positional encoding of the geometry colour net
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
 sample_points:
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget)

@@ -21,6 +21,15 @@ def test_override_and_files_merge() -> None:
     assert parse_overrides("a.b=1 c='x y'") == [("a.b", 1), ("c", "x y")]
 
 
+def test_derived_defaults_reproduce_the_presets_values() -> None:
+    """The rules behind ``null`` defaults give the values the presets used to set by hand."""
+    demo = load_config("configs/demo.yaml")
+    assert section(demo, "fine_sdf").geometry_freqs == 4  # 96^3: the preset's old explicit 4
+    assert section(load_config(""), "fine_sdf").geometry_freqs == 6  # 256^3: the old default 6
+    assert section(load_config("", "fine_sdf.position_freqs=3"), "fine_sdf").geometry_freqs == 3
+    assert section(demo, "coarse_sdf").carving_resolution == 48 and section(load_config(""), "coarse_sdf").carving_resolution == 64
+
+
 def test_exponent_without_dot_is_a_number() -> None:
     cfg = load_config("", "coarse_sdf.lr_sdf=1e-3")  # YAML 1.1 reads this as the string "1e-3"
     assert section(cfg, "coarse_sdf").lr_sdf == 1e-3

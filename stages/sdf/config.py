@@ -100,12 +100,17 @@ class FineSDFConfig(SDFTrainConfig):
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
     net_width: Optional[int] = None  # hidden width of the colour MLPs; None = the previous stage's colour net's (its color.pt; 128 without one), so that carry_over keeps it
     net_depth: Optional[int] = None  # hidden layers of the colour MLPs; None = the previous stage's colour net's (3 without one)
-    position_freqs: int = 6  # positional-encoding frequencies of the position for the first (geometry) colour net
+    position_freqs: Optional[int] = None  # positional-encoding frequencies of the position for the first (geometry) colour net; None = one per octave of the final grid, floor(log2(resolution)) - 2 (4 at 96^3, 6 at 256^3)
     geo_rgb_weight: float = 1.0  # weight of the RGB loss on the first colour net's output (the second gets 1)
     extra_weight: float = 1.0  # loss weight of the rays of the extra (3DGS-rendered) views
     extra_rays: float = 0.5  # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views (1 cycle / SDF-only at 10 views: 0.984x at 0.5, 0.991x at 1.0, 1.013x pooled; see the README)
     carry_over: bool = True  # start from the previous stage's feature grid and colour nets (where shapes match)
     continue_fine: bool = True  # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
+
+    @property
+    def geometry_freqs(self) -> int:
+        """``position_freqs``, or with None one frequency per octave of the final grid: floor(log2(resolution)) - 2."""
+        return self.position_freqs if self.position_freqs is not None else max(0, int(math.log2(self.resolution)) - 2)
 
 
 @dataclass

@@ -131,7 +131,7 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     torch.manual_seed(cfg.seed)
     width, depth = color_net_shape(cfg, Path(init_sdf).with_name("color.pt"))
     color = ColorModel(
-        "dual", cfg.feature_channels, width, depth, cfg.viewdir_freqs, cfg.position_freqs,
+        "dual", cfg.feature_channels, width, depth, cfg.viewdir_freqs, cfg.geometry_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
     ).to(device)  # fmt: skip
     features = torch.zeros(geom.n_points, cfg.feature_channels, device=device)
