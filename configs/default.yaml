@@ -97,6 +97,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
+  normal_grad: true      # the photometric loss reaches the SDF through that normal too (IDR/NeuS's shading cue); false: the nets read it detached, and the SDF moves only by where the rays stop
   grad_smooth_sigma: 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
@@ -122,7 +123,7 @@ mesh:                   # ExtractMesh: marching cubes + largest-component cleani
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)
   smooth_sigma: 1.0      # Gaussian blur (voxels of the SDF's own grid) of the SDF before marching cubes: damps the voxel-scale bumps the per-voxel optimisation leaves (see the README); 0 = the raw grid's zero level; with fairing_tau > 0 the field the fairing's limits are measured from
-  fairing_tau: 2.0       # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone)
+  fairing_tau: 2.0       # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone); the visual hull's and the coarse mesh's (fine_sdf.mesh_fairing_tau: the fine meshes')
   fairing_margin: 1.5    # voxels: the fairing removes (adds) at most the part's (gap's) local half-thickness less this, so thin legs and handles are not cut through
   fairing_radius: 2      # voxels: a point's local half-thickness is the largest |SDF| of the blurred field within this many grid points of it, on its side of the surface
   chunk: 4194304         # points per chunk of the trilinear resampling
@@ -158,6 +159,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
+  normal_grad: false     # the photometric loss reaches the SDF through the colour nets' normal input; off here (read detached: calmer walls, see the README), on in the coarse stage
   grad_smooth_sigma: 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
   smooth_render: false   # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
   weight_threshold: 0.0001  # samples whose rendering weight is below this are skipped (no colour, no grad)
@@ -178,6 +180,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   extra_rays: 0.5        # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views
   carry_over: true       # start from the previous stage's feature grid and colour nets (where shapes match)
   continue_fine: true    # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
+  mesh_fairing_tau: 4.0  # thin-plate fairing time (voxels^4 of the fine grid) of this stage's mesh, in place of mesh.fairing_tau (which the visual hull and the coarse mesh keep): twice the smoothing (a wavelength of 6 voxels to 0.02, 8 to 0.25, 12 to 0.75), see the README
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
   init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
   points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)

@@ -79,3 +79,11 @@ def test_every_preset_loads(preset: str) -> None:
 def test_schema_types_are_the_dataclass_type_hints(name: str) -> None:
     """The types read from the dataclass source (no import) are what the imported dataclass declares."""
     assert field_types(SECTIONS[name]) == typing.get_type_hints(section_class(name))
+
+
+def test_fine_meshes_take_the_fine_fairing_time() -> None:
+    cfg = load_config("configs/demo.yaml", "fine_sdf.mesh_fairing_tau=6")
+    mesh = section(cfg, "mesh")
+    fine_mesh = section(cfg, "fine_sdf").mesh_config(mesh)
+    assert mesh.fairing_tau == 2.0 and fine_mesh.fairing_tau == 6.0
+    assert dataclasses.replace(fine_mesh, fairing_tau=mesh.fairing_tau) == mesh

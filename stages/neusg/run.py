@@ -242,7 +242,7 @@ def run_joint_sdf(
         cfg: NeuSG settings (guidance weights and routing, phase schedule, Gaussian learning rates).
         sdf_cfg: the SDF side's training settings (the ``fine_sdf`` section; ``eikonal_weight`` and ``rgb_loss`` are
             replaced by ``cfg.eikonal_weight`` and ``cfg.rgb_loss``).
-        mesh_cfg: marching-cubes settings of the final mesh.
+        mesh_cfg: marching-cubes settings of the final mesh (with ``sdf_cfg.mesh_fairing_tau``).
         out_dir: existing folder; receives ``sdf.h5``, ``color.pt``, ``gaussians.ply``, ``log.csv`` (every loss
             term, SDF rows and Gaussian-phase rows), ``mesh_raw.ply``, ``mesh.ply``, ``renders/test/<view>.png``
             (and ``checkpoint.pt`` + ``neusg_checkpoint.pt`` while training: calling again resumes).
@@ -282,6 +282,7 @@ def run_joint_sdf(
     test_psnr = trainer.write_outputs(out_dir, "neusg", scene.test_views)
     joint.write_log(out_dir / "log.csv")
     write_ply(out_dir / "gaussians.ply", gs.model)
+    mesh_cfg = sdf_cfg.mesh_config(mesh_cfg)
     mesh = run_extract_mesh(out_dir / "sdf.h5", mesh_cfg, out_dir, lambda f, m: progress(0.95 + 0.05 * f, m))
     final, n_points = guidance.evaluate()
     (out_dir / CHECKPOINT).unlink(missing_ok=True)

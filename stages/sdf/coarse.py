@@ -111,6 +111,7 @@ def initial_model(
     color = ColorModel(
         "feature", cfg.feature_channels, cfg.net_width, cfg.net_depth, cfg.viewdir_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
+        normal_grad=cfg.normal_grad,
     ).to(device)
     start = "the ground-truth mesh" if cfg.init == "ground_truth" else "the visual hull" if use_hull else "a sphere"
     logger.info("coarse SDF grid %s, voxel %.4f, hull from %s, initialised from %s", geom.shape, geom.voxel_size,

@@ -42,6 +42,8 @@ class ColorModel(nn.Module):
     point, so with few views the geometry, not the colour net, has to explain the photos (shape-radiance ambiguity).
     ``normal_input=False`` leaves the SDF normal out of both nets: the photometric loss then reaches the geometry only
     through where the rays stop (multi-view consistency), not by tilting normals to paint per-pixel shading.
+    ``normal_grad=False`` keeps the normal as an input but detached: the nets still shade with it, and the
+    photometric loss moves the SDF only through where the rays stop.
     """
 
     def __init__(
@@ -55,6 +57,7 @@ class ColorModel(nn.Module):
         diffuse: bool = False,
         view_dependent: bool = True,
         normal_input: bool = True,
+        normal_grad: bool = True,
     ):
         super().__init__()
         self.kind = kind
@@ -68,12 +71,14 @@ class ColorModel(nn.Module):
             diffuse=diffuse,
             view_dependent=view_dependent,
             normal_input=normal_input,
+            normal_grad=normal_grad,
         )
         self.diffuse = diffuse
         self.viewdir_freqs = viewdir_freqs
         self.position_freqs = position_freqs
         self.view_dependent = view_dependent
         self.normal_input = normal_input
+        self.normal_grad = normal_grad
         n_dir = 3 * (1 + 2 * viewdir_freqs) if view_dependent else 0
         n_normal = 3 if normal_input else 0
         self.feature_net = mlp(feature_channels + n_normal + n_dir, width, depth, 3)
@@ -90,7 +95,7 @@ class ColorModel(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Returns ``{"rgb": [N, 3]}`` and, for ``dual``, ``"rgb_geo"``: the first net's colour."""
         d = positional_encoding(dirs, self.viewdir_freqs) if self.view_dependent else dirs[:, :0]
-        n = normals if self.normal_input else normals[:, :0]
+        n = (normals if self.normal_grad else normals.detach()) if self.normal_input else normals[:, :0]
         logit = self.feature_net(torch.cat([features, n, d], -1))
         if self.diffuse:
             logit = logit + features[:, :3]

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Optional
 
 from stages.sdf.optim import SecondMoment
@@ -50,6 +50,7 @@ class SDFTrainConfig:
     viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
+    normal_grad: bool = True  # the photometric loss reaches the SDF through that normal too (IDR/NeuS's shading cue); off: the nets read it detached, and the SDF moves only by where the rays stop
     grad_smooth_sigma: float = 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off
     smooth_render: bool = False  # render the blurred grid (Voxurf's smoothed SDF: Adam moves a raw grid behind it)
     weight_threshold: float = 1e-4  # samples whose rendering weight is below this are skipped (no colour, no grad)
@@ -98,6 +99,7 @@ class FineSDFConfig(SDFTrainConfig):
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
     lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
+    normal_grad: bool = False  # the photometric loss reaches the SDF through the colour nets' normal input; off here (read detached: calmer walls, see the README), on in the coarse stage
     net_width: Optional[int] = None  # hidden width of the colour MLPs; None = the previous stage's colour net's (its color.pt; 128 without one), so that carry_over keeps it
     net_depth: Optional[int] = None  # hidden layers of the colour MLPs; None = the previous stage's colour net's (3 without one)
     position_freqs: Optional[int] = None  # positional-encoding frequencies of the position for the first (geometry) colour net; None = one per octave of the final grid, floor(log2(resolution)) - 2 (4 at 96^3, 6 at 256^3)
@@ -106,11 +108,16 @@ class FineSDFConfig(SDFTrainConfig):
     extra_rays: float = 0.5  # rays a step from the extra views, a multiple of batch_rays, drawn on top of the batch_rays from the training views (1 cycle / SDF-only at 10 views: 0.984x at 0.5, 0.991x at 1.0, 1.013x pooled; see the README)
     carry_over: bool = True  # start from the previous stage's feature grid and colour nets (where shapes match)
     continue_fine: bool = True  # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
+    mesh_fairing_tau: float = 4.0  # thin-plate fairing time (voxels^4 of the fine grid) of this stage's mesh, in place of mesh.fairing_tau (which the visual hull and the coarse mesh keep): twice the smoothing (a wavelength of 6 voxels to 0.02, 8 to 0.25, 12 to 0.75), see the README
 
     @property
     def geometry_freqs(self) -> int:
         """``position_freqs``, or with None one frequency per octave of the final grid: floor(log2(resolution)) - 2."""
         return self.position_freqs if self.position_freqs is not None else max(0, int(math.log2(self.resolution)) - 2)
+
+    def mesh_config(self, mesh: MeshConfig) -> MeshConfig:
+        """The marching-cubes settings of this stage's mesh: ``mesh`` with the fine stage's fairing time."""
+        return replace(mesh, fairing_tau=self.mesh_fairing_tau)
 
 
 @dataclass
@@ -120,7 +127,7 @@ class MeshConfig:
     resolution: int = 512  # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
     clean: bool = True  # keep only the largest connected component (by face count)
     smooth_sigma: float = 1.0  # Gaussian blur (voxels of the SDF's own grid) of the SDF before marching cubes: damps the voxel-scale bumps the per-voxel optimisation leaves (see the README); 0 = the raw grid's zero level; with fairing_tau > 0 the field the fairing's limits are measured from
-    fairing_tau: float = 2.0  # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone)
+    fairing_tau: float = 2.0  # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone); the visual hull's and the coarse mesh's (FineSDFConfig.mesh_fairing_tau: the fine meshes')
     fairing_margin: float = 1.5  # voxels: the fairing removes (adds) at most the part's (gap's) local half-thickness less this, so thin legs and handles are not cut through
     fairing_radius: int = 2  # voxels: a point's local half-thickness is the largest |SDF| of the blurred field within this many grid points of it, on its side of the surface
     chunk: int = 4194304  # points per chunk of the trilinear resampling

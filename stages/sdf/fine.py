@@ -133,6 +133,7 @@ def initial_model(init_sdf: Path, cfg: FineSDFConfig, device: torch.device) -> S
     color = ColorModel(
         "dual", cfg.feature_channels, width, depth, cfg.viewdir_freqs, cfg.geometry_freqs,
         diffuse=cfg.diffuse_shortcut, view_dependent=cfg.view_dependent, normal_input=cfg.normal_input,
+        normal_grad=cfg.normal_grad,
     ).to(device)  # fmt: skip
     features = torch.zeros(geom.n_points, cfg.feature_channels, device=device)
     if cfg.carry_over:
@@ -167,7 +168,7 @@ def run_fine_sdf(
         scene_dir: prepared scene folder (training and test views).
         init_sdf: ``sdf.h5`` of a CoarseSDF (or a previous FineSDF) run.
         cfg: fine settings.
-        mesh_cfg: marching-cubes settings of the final mesh.
+        mesh_cfg: marching-cubes settings of the final mesh (with ``cfg.mesh_fairing_tau``).
         out_dir: existing folder; receives ``sdf.h5``, ``color.pt``, ``log.csv``, ``mesh_raw.ply``, ``mesh.ply``,
             ``renders/test/<view>.png`` (and ``checkpoint.pt`` while training, for resuming).
         extra_scene_dirs: prepared scenes whose ``extra`` views (images + optional masks) are trained on with
@@ -192,7 +193,8 @@ def run_fine_sdf(
 
     trainer.run(out_dir, lambda f, m: progress(0.95 * f, m), "fine SDF", before_step=upsample)
     test_psnr = trainer.write_outputs(out_dir, "fine", scene.test_views)
-    mesh: MeshResult = run_extract_mesh(out_dir / "sdf.h5", mesh_cfg, out_dir, lambda f, m: progress(0.95 + 0.05 * f, m))
+    mesh_progress: ProgressFn = lambda f, m: progress(0.95 + 0.05 * f, m)
+    mesh: MeshResult = run_extract_mesh(out_dir / "sdf.h5", cfg.mesh_config(mesh_cfg), out_dir, mesh_progress)
     last = trainer.rows[-1]
     return FineSDFResult(
         iterations=trainer.iteration,
