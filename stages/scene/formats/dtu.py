@@ -37,6 +37,8 @@ def decompose(P: np.ndarray, where: Path, name: str) -> tuple[np.ndarray, np.nda
         K, R, t = cv2.decomposeProjectionMatrix(P[:3, :4].astype(np.float64))[:3]
     except cv2.error as e:
         raise InputError(where, f"view {name}: world_mat is not a valid projection matrix") from e
+    if not np.isfinite(K).all() or abs(K[2, 2]) < 1e-12:  # a zero or rank-deficient world_mat
+        raise InputError(where, f"view {name}: world_mat is not a valid projection matrix (degenerate intrinsics)")
     K = K / K[2, 2]
     if abs(K[0, 1]) > SKEW_TOL * abs(K[0, 0]):
         raise InputError(where, f"view {name}: skewed intrinsics (skew {K[0, 1]:.3g}) are not supported")
