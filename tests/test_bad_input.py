@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -456,11 +457,16 @@ def test_bad_input_is_one_line_and_exit_2(case: Case, sources: dict[str, Path], 
     scene = make_scene(case, sources, tmp_path)
     workdir = tmp_path / "w"
     args = [a.format(tmp=tmp_path) for a in (*HOLD_OUT[case.fmt], *case.args)]
-    code = main(["run", "SurfaceSplatCycle", "--scene", scene, "--workdir", str(workdir), "--config", "tiny.yaml",
-                 *args])
+    with warnings.catch_warnings(record=True) as caught:  # pytest keeps them off stderr; a console would show them
+        warnings.simplefilter("always")
+        code = main(["run", "SurfaceSplatCycle", "--scene", scene, "--workdir", str(workdir), "--config", "tiny.yaml",
+                     *args])
     err = capsys.readouterr().err
     assert code == 2, err
     assert_one_line(err, [n.format(src=scene) for n in case.needles])
+    ours = [f"{w.filename}:{w.lineno}: {w.message}" for w in caught
+            if any(Path(w.filename).resolve().is_relative_to(ROOT / d) for d in ("stages", "pipeline"))]
+    assert not ours, ours
     assert_nothing_ran(workdir)
 
 
