@@ -226,42 +226,24 @@ def test_smooth_sparse_is_a_symmetric_mass_preserving_blur():
 
 
 @pytest.mark.parametrize("kind", ["feature", "dual"])
-def test_colour_without_normal_input_ignores_the_normal(kind):
+def test_colour_reads_the_normal_as_configured(kind):
+    """normal_input=False ignores the normal; normal_grad=False reads it (the same colours) but passes no gradient."""
     torch.manual_seed(0)
     n = 16
     pts, dirs = torch.randn(n, 3), torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
     sdf, feats = torch.randn(n), torch.randn(n, 4)
     normals = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1, eps=1e-6).requires_grad_(True)
-    for normal_input in (True, False):
-        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_input=normal_input)
-        for layer in color.modules():  # non-zero last layers, so that the output depends on its inputs
-            if isinstance(layer, torch.nn.Linear):
-                torch.nn.init.normal_(layer.weight)
-        out = color(pts, dirs, sdf, normals, feats)
-        total = sum(v.sum() for v in out.values())
-        (grad,) = torch.autograd.grad(total, normals)
-        assert (grad.abs().max() > 1e-4) == normal_input
-
-
-@pytest.mark.parametrize("kind", ["feature", "dual"])
-def test_colour_with_detached_normal_reads_it_without_a_gradient(kind):
-    torch.manual_seed(0)
-    n = 16
-    pts, dirs = torch.randn(n, 3), torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
-    sdf, feats = torch.randn(n), torch.randn(n, 4)
-    normals = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1, eps=1e-6).requires_grad_(True)
-    outputs = {}
-    for normal_grad in (True, False):
+    rgb = {}
+    for normal_input, normal_grad in ((True, True), (True, False), (False, True)):
         torch.manual_seed(1)
-        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_grad=normal_grad)
+        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_input=normal_input, normal_grad=normal_grad)
         for layer in color.modules():  # non-zero last layers, so that the output depends on its inputs
             if isinstance(layer, torch.nn.Linear):
                 torch.nn.init.normal_(layer.weight)
         out = color(pts, dirs, sdf, normals, feats)
-        outputs[normal_grad] = out["rgb"].detach()
-        total = sum(v.sum() for v in out.values())
-        grad = torch.autograd.grad(total, normals, allow_unused=True)[0]
-        assert (grad is not None and grad.abs().max() > 1e-4) == normal_grad
-        other = color(pts, dirs, sdf, -normals, feats)["rgb"]
-        assert (other - out["rgb"]).abs().max() > 1e-3  # the colour still depends on the normal
-    assert torch.equal(outputs[True], outputs[False])  # the same colours, only the gradient differs
+        rgb[normal_input, normal_grad] = out["rgb"].detach()
+        (grad,) = torch.autograd.grad(sum(v.sum() for v in out.values()), normals, allow_unused=True)
+        assert (grad is not None and grad.abs().max() > 1e-4) == (normal_input and normal_grad)
+        flipped = color(pts, dirs, sdf, -normals, feats)["rgb"].detach()
+        assert ((flipped - rgb[normal_input, normal_grad]).abs().max() > 1e-3) == normal_input
+    assert torch.equal(rgb[True, True], rgb[True, False])
