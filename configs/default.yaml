@@ -123,7 +123,7 @@ mesh:                   # ExtractMesh: marching cubes + largest-component cleani
   resolution: 512        # marching-cubes resolution: cube root of the number of voxels in the SDF's bbox
   clean: true            # keep only the largest connected component (by face count)
   smooth_sigma: 1.0      # Gaussian blur (voxels of the SDF's own grid) of the SDF before marching cubes: damps the voxel-scale bumps the per-voxel optimisation leaves (see the README); 0 = the raw grid's zero level; with fairing_tau > 0 the field the fairing's limits are measured from
-  fairing_tau: 2.0       # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone); the visual hull's and the coarse mesh's (fine_sdf.mesh_fairing_tau: the fine meshes')
+  fairing_tau: 2.0       # thin-plate fairing of the SDF before marching cubes, the time (voxels^4) of v_t = -laplacian^2 v: keeps planes and spheres, damps a wavelength of 4 voxels to 3e-4, 6 to 0.14, 8 to 0.5 (the blur's 0.29 / 0.58 / 0.73), 12 to 0.87; 0 = off (the Gaussian blur alone); for the visual hull and coarse meshes (the fine meshes: fine_sdf.mesh_fairing_tau)
   fairing_margin: 1.5    # voxels: the fairing removes (adds) at most the part's (gap's) local half-thickness less this, so thin legs and handles are not cut through
   fairing_radius: 2      # voxels: a point's local half-thickness is the largest |SDF| of the blurred field within this many grid points of it, on its side of the surface
   chunk: 4194304         # points per chunk of the trilinear resampling

@@ -40,8 +40,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.fg_ratio": (0, 1),
     "fine_sdf.extra_rays": (0, None),
     "*.*sigma": (0, None),  # blur widths in voxels (0 = off)
-    "mesh.fairing_*": (0, None),  # fairing time and widths in voxels (tau 0 = off)
-    "fine_sdf.mesh_fairing_tau": (0, None),  # the fine mesh's fairing time (0 = off)
+    "*.*fairing_*": (0, None),  # fairing times and widths in voxels (tau 0 = off)
     "*.lr_final_ratio": (0, 1),
     "*.bbox_padding": (0, None),
     "*.mask_dilation": (0, None),
