@@ -157,7 +157,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   net_width: null        # hidden width of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_width), so carry_over keeps it
   net_depth: null        # hidden layers of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_depth)
   viewdir_freqs: 4       # positional-encoding frequencies of the view direction
-  view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
+  view_dependent: false  # feed the view direction to the colour nets; off here: one colour per point, so what differs between the photos is left to the geometry, not to a view-dependent colour that does not carry over to new views (held-out +0.2-1.4 dB, Chamfer 0.96-1.00x, see the README); on in the coarse stage
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   normal_grad: false     # the photometric loss reaches the SDF through the colour nets' normal input; off here (read detached: calmer walls, see the README), on in the coarse stage
   grad_smooth_sigma: 1.5  # Gaussian blur (voxels) of the SDF gradient (and of smooth_render): few rays a voxel, Adam random-walks it otherwise; 0 = off

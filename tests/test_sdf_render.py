@@ -226,24 +226,30 @@ def test_smooth_sparse_is_a_symmetric_mass_preserving_blur():
 
 
 @pytest.mark.parametrize("kind", ["feature", "dual"])
-def test_colour_reads_the_normal_as_configured(kind):
-    """normal_input=False ignores the normal; normal_grad=False reads it (the same colours) but passes no gradient."""
+def test_colour_reads_normal_and_view_direction_as_configured(kind):
+    """normal_input=False ignores the normal; normal_grad=False reads it (the same colours) but passes no gradient;
+    view_dependent=False gives every view direction the same colour."""
     torch.manual_seed(0)
     n = 16
     pts, dirs = torch.randn(n, 3), torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
     sdf, feats = torch.randn(n), torch.randn(n, 4)
     normals = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1, eps=1e-6).requires_grad_(True)
     rgb = {}
-    for normal_input, normal_grad in ((True, True), (True, False), (False, True)):
+    for normal_input, normal_grad, view_dependent in (
+        (True, True, True), (True, False, True), (False, True, True), (True, False, False)
+    ):  # fmt: skip
         torch.manual_seed(1)
-        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_input=normal_input, normal_grad=normal_grad)
+        color = ColorModel(kind, 4, 8, 1, 2, position_freqs=1, normal_input=normal_input, normal_grad=normal_grad,
+                           view_dependent=view_dependent)  # fmt: skip
         for layer in color.modules():  # non-zero last layers, so that the output depends on its inputs
             if isinstance(layer, torch.nn.Linear):
                 torch.nn.init.normal_(layer.weight)
         out = color(pts, dirs, sdf, normals, feats)
-        rgb[normal_input, normal_grad] = out["rgb"].detach()
+        base = rgb[normal_input, normal_grad, view_dependent] = out["rgb"].detach()
         (grad,) = torch.autograd.grad(sum(v.sum() for v in out.values()), normals, allow_unused=True)
         assert (grad is not None and grad.abs().max() > 1e-4) == (normal_input and normal_grad)
         flipped = color(pts, dirs, sdf, -normals, feats)["rgb"].detach()
-        assert ((flipped - rgb[normal_input, normal_grad]).abs().max() > 1e-3) == normal_input
-    assert torch.equal(rgb[True, True], rgb[True, False])
+        assert ((flipped - base).abs().max() > 1e-3) == normal_input
+        turned = color(pts, -dirs, sdf, normals, feats)["rgb"].detach()
+        assert ((turned - base).abs().max() > 1e-3) == view_dependent
+    assert torch.equal(rgb[True, True, True], rgb[True, False, True])

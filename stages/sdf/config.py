@@ -99,6 +99,7 @@ class FineSDFConfig(SDFTrainConfig):
     inv_s_end: float = 1000.0  # NeuS s at the last iteration (linear schedule)
     lr_sdf: float = 4e-3  # Adam learning rate of the SDF grid (2x per_entry's 2e-3, as coarse)
     tv_sdf_weight: float = 0.05  # weight of the total-variation gradient on the SDF grid
+    view_dependent: bool = False  # feed the view direction to the colour nets; off here: one colour per point, so what differs between the photos is left to the geometry, not to a view-dependent colour that does not carry over to new views (held-out +0.2-1.4 dB, Chamfer 0.96-1.00x, see the README); on in the coarse stage
     normal_grad: bool = False  # the photometric loss reaches the SDF through the colour nets' normal input; off here (read detached: calmer walls, see the README), on in the coarse stage
     net_width: Optional[int] = None  # hidden width of the colour MLPs; None = the previous stage's colour net's (its color.pt; 128 without one), so that carry_over keeps it
     net_depth: Optional[int] = None  # hidden layers of the colour MLPs; None = the previous stage's colour net's (3 without one)
