@@ -1,4 +1,5 @@
-"""What every bench records beside its numbers: the commit it ran at (``+dirty`` when tracked files differ), when,
+"""What every bench records beside its numbers: the commit it ran at (``+dirty`` when tracked files other than the
+benches' own results differ), when,
 and the versions of torch and of the packages the bootstrap pins (another numeric stack trains slightly different
 grids and Gaussians from the same commit)."""
 from __future__ import annotations
@@ -19,11 +20,14 @@ def pinned_names() -> list[str]:
 
 
 def commit() -> str:
-    """Short hash of HEAD, ``+dirty`` when tracked files differ from it ("unknown" outside a git checkout)."""
+    """Short hash of HEAD, ``+dirty`` when tracked files differ from it ("unknown" outside a git checkout).
+
+    Changes under ``bench/results/`` do not count: one bench's fresh table would otherwise mark the next bench of the
+    same session dirty although the code it runs is HEAD's."""
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)bench/results"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     except OSError:
         return "unknown"
     return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")

@@ -94,7 +94,7 @@ coarse_sdf:             # CoarseSDF: Voxurf-style coarse SDF grid (stages/sdf/co
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: 128         # hidden width of the colour MLP(s)
   net_depth: 3           # hidden layers of the colour MLP(s)
-  viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  viewdir_freqs: 4       # positional-encoding frequencies of the view direction (unused when view_dependent is false)
   view_dependent: true   # feed the view direction to the colour nets (off: one colour per point, sparse views)
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   normal_grad: true      # the photometric loss reaches the SDF through that normal too (IDR/NeuS's shading cue); false: the nets read it detached, and the SDF moves only by where the rays stop
@@ -156,7 +156,7 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   diffuse_shortcut: true  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
   net_width: null        # hidden width of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_width), so carry_over keeps it
   net_depth: null        # hidden layers of the colour MLPs; null = the previous stage's colour net (coarse_sdf.net_depth)
-  viewdir_freqs: 4       # positional-encoding frequencies of the view direction
+  viewdir_freqs: 4       # positional-encoding frequencies of the view direction (unused here: view_dependent is false)
   view_dependent: false  # feed the view direction to the colour nets; off here: one colour per point, so what differs between the photos is left to the geometry, not to a view-dependent colour that does not carry over to new views (held-out +0.2-1.4 dB, Chamfer 0.96-1.00x, see the README); on in the coarse stage
   normal_input: true     # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
   normal_grad: false     # the photometric loss reaches the SDF through the colour nets' normal input; off here (read detached: calmer walls, see the README), on in the coarse stage

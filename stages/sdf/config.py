@@ -47,7 +47,7 @@ class SDFTrainConfig:
     diffuse_shortcut: bool = True  # add the first 3 feature channels to the colour logit (DVGO; fast colour; the fine stage's carried-over grid keeps its meaning)
     net_width: int = 128  # hidden width of the colour MLP(s)
     net_depth: int = 3  # hidden layers of the colour MLP(s)
-    viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction
+    viewdir_freqs: int = 4  # positional-encoding frequencies of the view direction (unused when view_dependent is false)
     view_dependent: bool = True  # feed the view direction to the colour nets (off: one colour per point, sparse views)
     normal_input: bool = True  # feed the SDF normal to the colour nets (IDR/NeuS; off: shading baked into the colour grid)
     normal_grad: bool = True  # the photometric loss reaches the SDF through that normal too (IDR/NeuS's shading cue); off: the nets read it detached, and the SDF moves only by where the rays stop
