@@ -182,11 +182,11 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   continue_fine: true    # from a fine SDF (cycle >= 2): keep its resolution and sharpness (no restart)
   mesh_fairing_tau: 4.0  # thin-plate fairing time (voxels^4 of the fine grid) of this stage's mesh, in place of mesh.fairing_tau (which the visual hull and the coarse mesh keep): twice the smoothing (a wavelength of 6 voxels to 0.02, 8 to 0.25, 12 to 0.75), see the README
 sample_points:          # SamplePoints: mesh depth samples + sparse background points (stages/gaussians/config.py)
-  init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
+  init: mesh+colmap     # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both, random = n_random points in the bbox (no geometry)
   points_per_view: 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)
   use_mask: true        # keep only depth pixels inside the view's object mask when it has one
   background_margin: 0.02  # sparse points count as background when farther than this from the mesh
-  n_random: 10000       # random points inside the bbox when init=colmap finds no sparse points
+  n_random: 10000       # random points inside the bbox: init=random, or init=colmap finding no sparse points
   seed: 0               # random seed of the pixel / random-point sampling
 gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gaussians/config.py)
   iterations: 7000      # optimisation steps, one training view each

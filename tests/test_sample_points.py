@@ -108,3 +108,15 @@ def test_colmap_only_and_random_fallback(tmp_path):
     assert (xyz >= scene.bbox[0]).all() and (xyz <= scene.bbox[1]).all()
     with pytest.raises(InputError):
         run_sample_points(None, scene.root, None, SamplePointsConfig(init="mesh"), tmp_path)
+
+
+def test_random_init_needs_neither_mesh_nor_sparse_points(tmp_path):
+    scene, _ = sphere_scene(tmp_path / "scene", n_views=1)
+    out = tmp_path / "out"
+    out.mkdir()
+    res = run_sample_points(None, scene.root, None, SamplePointsConfig(init="random", n_random=64), out)
+    xyz, rgb = load_points(out / "init_points.ply")
+    assert (res.n_points, res.n_random_points, res.n_mesh_points, res.n_sparse_points) == (64, 64, 0, 0)
+    assert res.fallback is None and len(xyz) == 64
+    assert (xyz >= scene.bbox[0]).all() and (xyz <= scene.bbox[1]).all()
+    assert xyz.std(axis=0).min() > 0.2 * (scene.bbox[1] - scene.bbox[0]).min()  # spread over the box, not a point

@@ -11,7 +11,7 @@ from typing import Literal
 
 from stages.common import steps_of
 
-InitMode = Literal["colmap", "mesh", "mesh+colmap"]
+InitMode = Literal["colmap", "mesh", "mesh+colmap", "random"]
 Backend = Literal["auto", "torch", "reference", "gsplat"]
 
 
@@ -19,11 +19,11 @@ Backend = Literal["auto", "torch", "reference", "gsplat"]
 class SamplePointsConfig:
     """SamplePoints: surface points from mesh depth in every training view (+ sparse background points)."""
 
-    init: InitMode = "mesh+colmap"  # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both
+    init: InitMode = "mesh+colmap"  # colmap = sparse points only, mesh = mesh samples only, mesh+colmap = both, random = n_random points in the bbox (no geometry)
     points_per_view: int = 5000  # mesh depth pixels sampled per training view (paper: ~5k per view)
     use_mask: bool = True  # keep only depth pixels inside the view's object mask when it has one
     background_margin: float = 0.02  # sparse points count as background when farther than this from the mesh
-    n_random: int = 10000  # random points inside the bbox when init=colmap finds no sparse points
+    n_random: int = 10000  # random points inside the bbox: init=random, or init=colmap finding no sparse points
     seed: int = 0  # random seed of the pixel / random-point sampling
 
 

@@ -3,6 +3,8 @@
 The cleaned mesh is ray-cast into every training camera (open3d), about ``points_per_view`` valid depth pixels per view
 (inside the mask, when there is one) are back-projected to 3D and coloured by their pixel; COLMAP sparse points away
 from the object (outside its bbox or farther than ``background_margin`` from the mesh) are added for the background.
+``init: random`` starts from ``n_random`` points uniform in the bbox instead, so that the Gaussians owe nothing to the
+mesh (see the README: at 5 views their renders then correct the fine SDF where the mesh is wrong).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ class SamplePointsResult:
     n_mesh_points: int  # points sampled from the mesh depth maps
     n_sparse_points: int  # sparse points kept (background only when a mesh is used)
     n_sparse_total: int  # sparse points read
-    n_random_points: int  # random points in the bbox (fallback when init=colmap has no sparse points)
+    n_random_points: int  # random points in the bbox (init=random, or init=colmap without sparse points)
     fallback: Optional[str]  # why random points were used, else None
     n_views: int  # training views ray-cast
 
@@ -87,9 +89,9 @@ def run_sample_points(
     """Build the Gaussian initialisation ``init_points.ply`` from mesh depth samples and/or sparse points.
 
     Args:
-        mesh: cleaned mesh (needed unless ``cfg.init == "colmap"``).
+        mesh: cleaned mesh (needed when ``cfg.init`` has ``mesh``).
         scene_dir: prepared scene folder.
-        sparse_points: COLMAP ``points3D.ply`` (needed unless ``cfg.init == "mesh"``).
+        sparse_points: COLMAP ``points3D.ply`` (needed when ``cfg.init`` has ``colmap``).
         cfg: sampling settings.
         out_dir: output folder.
         progress: progress callback.
@@ -128,8 +130,9 @@ def run_sample_points(
 
     n_random, fallback = 0, None
     if n_mesh + n_sparse == 0:
-        fallback = f"no sparse points in {sparse_points}: {cfg.n_random} random points in the bbox"
-        logger.warning("SamplePoints: %s", fallback)
+        if cfg.init != "random":
+            fallback = f"no sparse points in {sparse_points}: {cfg.n_random} random points in the bbox"
+            logger.warning("SamplePoints: %s", fallback)
         n_random = cfg.n_random
         lo, hi = scene.bbox
         parts_xyz.append(lo + rng.random((n_random, 3)) * (hi - lo))
