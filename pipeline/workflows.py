@@ -274,6 +274,8 @@ class GaussiansOnly(StageTask):
         return self.upstream()["eval"].summary()
 
 
+MESH_INIT = "sample_points.init=mesh+colmap"  # the paper's 3DGS start, named: a preset may start the cycle otherwise
+
 # label, method, cycle, extra overrides
 ABLATION_ROWS: list[tuple[str, str, int, str]] = [
     ("Visual hull (mask carving)", "visual_hull", 1, ""),
@@ -282,8 +284,9 @@ ABLATION_ROWS: list[tuple[str, str, int, str]] = [
     ("SurfaceSplat, 1 cycle", "surfacesplat", 1, ""),
     ("SurfaceSplat, 2 cycles", "surfacesplat", 2, ""),
     ("3DGS init: COLMAP only", "gaussians", 1, "sample_points.init=colmap"),
-    ("3DGS init: mesh, no cleaning", "gaussians", 1, "mesh.clean=false"),
-    ("3DGS init: mesh + cleaning", "gaussians", 1, ""),
+    ("3DGS init: random points in the bbox", "gaussians", 1, "sample_points.init=random"),
+    ("3DGS init: mesh, no cleaning", "gaussians", 1, f"{MESH_INIT} mesh.clean=false"),
+    ("3DGS init: mesh + cleaning", "gaussians", 1, MESH_INIT),
 ]
 
 
@@ -299,9 +302,9 @@ class Ablation(StageTask):
         rows = list(ABLATION_ROWS)
         priors = self.normal_prior_overrides()
         if priors is not None:  # "mesh + cleaning" without the normal loss vs with it, on priors
-            rows = [(label, m, c, NO_NORMAL_LOSS) if label == "3DGS init: mesh + cleaning" else (label, m, c, x)
-                    for label, m, c, x in rows]  # fmt: skip
-            rows.append((NORMAL_ROW, "gaussians", 1, priors))
+            rows = [(label, m, c, f"{MESH_INIT} {NO_NORMAL_LOSS}") if label == "3DGS init: mesh + cleaning"
+                    else (label, m, c, x) for label, m, c, x in rows]  # fmt: skip
+            rows.append((NORMAL_ROW, "gaussians", 1, f"{MESH_INIT} {priors}".strip()))
         from pipeline.neusg import NEUSG_ROWS
 
         return rows + NEUSG_ROWS

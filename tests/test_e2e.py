@@ -217,6 +217,20 @@ def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> 
     assert len({plain.signature, anchored.signature, stereo.signature}) == 3
 
 
+def test_sample_points_needs_the_mesh_and_the_sparse_points_its_init_names(tmp_path: Path) -> None:
+    import pipeline
+
+    def upstream(init: str) -> set[str]:
+        task = pipeline.SamplePoints(scene="demo", config="configs/tiny.yaml", set=f"sample_points.init={init}",
+                                     workdir=str(tmp_path))  # fmt: skip
+        return set(task.upstream())
+
+    assert upstream("mesh+colmap") == {"scene", "mesh", "sparse"}
+    assert upstream("mesh") == {"scene", "mesh"}
+    assert upstream("colmap") == {"scene", "sparse"}
+    assert upstream("random") == {"scene"}  # owes nothing to the SDF: no coarse stage runs for it
+
+
 def test_coarse_sdf_anchored_to_stereo_points_runs_through_the_cli(tmp_path: Path) -> None:
     overrides = ["--set", "coarse_sdf.point_weight=0.1", "--set", "coarse_sdf.free_space_weight=0.1",
                  "--set", "coarse_sdf.anchor_points=stereo", "--set", "stereo.depth_planes=32"]  # fmt: skip

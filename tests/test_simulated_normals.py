@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import pipeline
-from pipeline.workflows import NO_NORMAL_LOSS, NORMAL_ROW, SIMULATED_PRIORS
+from pipeline.workflows import MESH_INIT, NO_NORMAL_LOSS, NORMAL_ROW, SIMULATED_PRIORS
 from stages.common import InputError
 from stages.scene.config import DemoSceneConfig, SceneConfig
 from stages.scene.model import Scene
@@ -111,7 +111,7 @@ def test_ablation_compares_no_normal_loss_with_simulated_priors(tmp_path: Path) 
     ablation = pipeline.Ablation(scene="demo", config="configs/tiny.yaml", workdir=str(tmp_path))
     rows = {label: (i, extra) for i, (label, _, _, extra) in enumerate(ablation.rows())}
     plain, with_normals = rows["3DGS init: mesh + cleaning"], rows[NORMAL_ROW]
-    assert plain[1] == NO_NORMAL_LOSS and with_normals[1] == "scene.simulated_normals=true"
+    assert plain[1] == f"{MESH_INIT} {NO_NORMAL_LOSS}" and with_normals[1] == f"{MESH_INIT} scene.simulated_normals=true"
     up = ablation.upstream()
     assert up[f"row{plain[0]}"].signature != up[f"row{with_normals[0]}"].signature
     assert len({t.signature for t in up.values()}) == len(up)  # no two rows are the same run
@@ -126,5 +126,5 @@ def test_ablation_normal_row_follows_the_source_folder(tmp_path: Path, files, ex
         (tmp_path / "src" / f).touch()
     rows = pipeline.Ablation(scene=str(tmp_path / "src"), config="configs/tiny.yaml", workdir=str(tmp_path)).rows()
     by_label = {label: x for label, _, _, x in rows}
-    assert by_label.get(NORMAL_ROW) == extra
-    assert by_label["3DGS init: mesh + cleaning"] == ("" if extra is None else NO_NORMAL_LOSS)
+    assert by_label.get(NORMAL_ROW) == (None if extra is None else f"{MESH_INIT} {extra}".strip())
+    assert by_label["3DGS init: mesh + cleaning"] == (MESH_INIT if extra is None else f"{MESH_INIT} {NO_NORMAL_LOSS}")
