@@ -53,7 +53,8 @@ def picture(stages: list[tuple[dict[str, Any], Path]], out: Path) -> None:
     first = {}
     for m, folder in stages:
         first.setdefault(m["stage"], folder)
-    meshes = [("coarse SDF", first["ExtractMesh"] / "mesh.ply"), ("fine SDF", last["FineSDF"] / "mesh.ply")]
+    meshes = [("coarse SDF", first["ExtractMesh"] / "mesh.ply")] if "ExtractMesh" in first else []  # not extracted
+    meshes.append(("fine SDF", last["FineSDF"] / "mesh.ply"))  # when the cycle's 3DGS starts from random points
     strips = mesh_strips(last["PrepareScene"], meshes)
     tests = sorted((last["FineSDF"] / "renders" / "test").glob("*.png"))
     if tests:
