@@ -53,8 +53,9 @@ def picture(stages: list[tuple[dict[str, Any], Path]], out: Path) -> None:
     first = {}
     for m, folder in stages:
         first.setdefault(m["stage"], folder)
-    meshes = [("coarse SDF", first["ExtractMesh"] / "mesh.ply")] if "ExtractMesh" in first else []  # not extracted
-    meshes.append(("fine SDF", last["FineSDF"] / "mesh.ply"))  # when the cycle's 3DGS starts from random points
+    # a cycle whose 3DGS starts from random points reads no coarse mesh, so ExtractMesh may not have run
+    meshes = [("coarse SDF", first["ExtractMesh"] / "mesh.ply")] if "ExtractMesh" in first else []
+    meshes.append(("fine SDF", last["FineSDF"] / "mesh.ply"))
     strips = mesh_strips(last["PrepareScene"], meshes)
     tests = sorted((last["FineSDF"] / "renders" / "test").glob("*.png"))
     if tests:
