@@ -6,6 +6,7 @@ from typing import Literal, Optional
 
 SceneFormat = Literal["auto", "dtu", "mobilebrick", "blender", "ingp", "llff", "colmap"]
 Background = Literal["white", "black", "none"]
+DEMO_VERSION = 1  # version of the demo generator (stages/scene/demo.py): bump when the generated scene changes (part of the source fingerprint; kept here so that hashing it does not import the generator's open3d / trimesh)
 
 
 @dataclass

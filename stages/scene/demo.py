@@ -15,7 +15,6 @@ from stages.scene.config import DemoSceneConfig
 from stages.scene.normalize import matvec
 from stages.scene.source import SourceScene, SourceView, pinhole_K
 
-DEMO_VERSION = 1  # bump when the generated scene changes (part of the source fingerprint)
 SUPERSAMPLE = 3  # rays per pixel side (anti-aliased images and soft masks)
 LIGHTS = np.array([[0.5, -0.6, 0.8], [-0.7, 0.4, 0.3]])  # two directional lights (world, towards the light)
 LIGHT_POWER = np.array([0.6, 0.3])

@@ -16,8 +16,7 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 from stages.common import InputError, config_to_dict, sha256_file
-from stages.scene.config import DemoSceneConfig, SceneConfig
-from stages.scene.demo import DEMO_VERSION
+from stages.scene.config import DEMO_VERSION, DemoSceneConfig, SceneConfig
 
 DEMO = "demo"
 RACY_SECONDS = 2.0  # files modified this recently are hashed again next time (coarse file-system timestamps)
