@@ -224,3 +224,11 @@ def test_scene_may_not_read_files_outside_its_folder(tmp_path: Path, file_path: 
     name = ".hidden.png" if "hidden" in file_path else str(tmp_path / "x.png")
     assert err.value.path.endswith(name) and "transforms.json" in str(err.value)
     assert len(load_source(_ingp_scene(tmp_path / "ok", "images/b.png")).views) == 2
+
+
+def test_hashing_a_source_imports_no_mesh_library() -> None:
+    """A cached rerun hashes the source first: the fingerprint module must not pull in open3d / trimesh (1.6 s)."""
+    code = "import sys, stages.scene.fingerprint; print(sorted({'open3d', 'trimesh'} & set(sys.modules)))"
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True)
+    assert res.stdout.strip() == "[]"

@@ -15,6 +15,7 @@ from stages.scene.config import DemoSceneConfig
 from stages.scene.normalize import matvec
 from stages.scene.source import SourceScene, SourceView, pinhole_K
 
+# the generator's version, DEMO_VERSION, lives in stages/scene/config.py: bump it there when this file renders differently
 SUPERSAMPLE = 3  # rays per pixel side (anti-aliased images and soft masks)
 LIGHTS = np.array([[0.5, -0.6, 0.8], [-0.7, 0.4, 0.3]])  # two directional lights (world, towards the light)
 LIGHT_POWER = np.array([0.6, 0.3])
