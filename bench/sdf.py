@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.config import load_config  # noqa: E402
 from stages.common import config_from_dict  # noqa: E402
 from stages.scene.model import Scene, View  # noqa: E402
 from stages.sdf import CoarseSDFConfig, FineSDFConfig, MeshConfig, load_model, render_sdf  # noqa: E402
@@ -49,10 +49,8 @@ RESULTS = ROOT / "bench" / "results"
 
 
 def preset(name: str, section: str) -> dict:
-    """The keys of ``section`` in configs/<name>.yaml (empty when absent)."""
-    path = ROOT / "configs" / f"{name}.yaml"
-    data = yaml.safe_load(path.read_text()) if path.exists() else {}
-    return dict((data or {}).get(section) or {})
+    """Section ``section`` of configs/<name>.yaml loaded over the defaults (``FOLLOWS`` keys resolved)."""
+    return dict(load_config(f"configs/{name}.yaml")[section])
 
 
 def demo_scene(work: Path) -> Path:

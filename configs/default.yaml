@@ -129,7 +129,7 @@ mesh:                   # ExtractMesh: marching cubes + largest-component cleani
   chunk: 4194304         # points per chunk of the trilinear resampling
 fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extra views (stages/sdf/config.py FineSDFConfig)
   iterations: 20000      # training iterations
-  batch_rays: 8192       # rays per iteration, drawn at random from all training pixels
+  batch_rays: 8192       # rays per iteration, drawn at random from all training pixels; follows coarse_sdf.batch_rays unless a config sets it (pipeline/config.py FOLLOWS)
   step_ratio: 0.5        # ray-marching step in voxels
   gradient: central      # SDF gradient: central differences (smooth, Voxurf) | trilinear (8x cheaper)
   section: sampled       # SDF at the ends of a sample's ray section: sampled from the grid (exact transmittance) | extrapolated with the gradient (NeuS)

@@ -17,7 +17,6 @@ fine_sdf:
   resolution: 96        # final grid
   upsample_at_frac: [0.6]  # one progressive upsampling step, at 300
   iterations: 500       # instead of 20k
-  batch_rays: 1024      # instead of 8192
   inv_s_end: 500.0      # sharper than coarse, less than the full-size 1000 (400 -> 1000: bumpier, 0.79x the hull)
   extra_rays: 1.0       # rays a step from the 3DGS renders, x batch_rays (default 0.5): with the random 3DGS start below, as many as from the photographs (bench/quality.py, 1 cycle / SDF-only: 5 views 0.902x vs 0.920x, 10 views 0.962x vs 0.968x; 2.0: 0.905x at 5 views, README)
 sample_points:

@@ -18,7 +18,6 @@ fine_sdf:
   resolution: 112       # final grid
   upsample_at_frac: [0.5]  # one upsampling step, half-way
   iterations: 1200      # instead of 20k
-  batch_rays: 1024      # instead of 8192
   position_freqs: 6     # the frequencies measured in bench/results/dtu_cpu.md (auto would give 4 at 112^3; not re-measured)
   render_supersample: 1  # one ray a pixel for the 25 held-out 400x300 renders (2x2 is 4x the rays: an estimated 4-5 min more on 2 cores)
 gaussians:

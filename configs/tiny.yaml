@@ -25,7 +25,6 @@ fine_sdf:
   resolution: 32        # tiny grids
   upsample_at_frac: [0.5]  # exercises the progressive upsampling (step 15)
   iterations: 30        # seconds
-  batch_rays: 256       # small batches
   feature_channels: 4   # tiny feature grid
   inv_s_start: 60.0     # continue from the tiny coarse schedule
   inv_s_end: 120.0      # a short schedule

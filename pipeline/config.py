@@ -44,6 +44,13 @@ SECTIONS: dict[str, str] = {
 }
 
 
+# Keys that follow another key unless a config file or override sets them: a budget set once reaches both stages.
+# default.yaml gives the two the same default (tests/test_config.py).
+FOLLOWS: dict[str, str] = {
+    "fine_sdf.batch_rays": "coarse_sdf.batch_rays",  # photograph rays a step: the fine stage's as the coarse stage's
+}
+
+
 class ConfigError(ValueError):
     """A configuration file or override is invalid (unknown key, bad value, unreadable file)."""
 
@@ -115,9 +122,11 @@ def parse_overrides(text: str | Iterable[str]) -> list[tuple[str, Any]]:
 
 
 def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterable[str] = "") -> dict[str, Any]:
-    """Merge default.yaml, the given config files (comma-separated string or list) and the overrides."""
+    """Merge default.yaml, the given config files (comma-separated string or list) and the overrides; then each
+    ``FOLLOWS`` key that none of them sets takes its leader's value."""
     defaults = _read_yaml(DEFAULT_CONFIG)
     cfg = copy.deepcopy(defaults)
+    explicit: set[str] = set()
     files = [f for f in (config_files.split(",") if isinstance(config_files, str) else config_files) if f]
     for f in files:
         path = Path(f)
@@ -127,6 +136,7 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
         _check_known(data, defaults, str(path))
         _check_values(data, str(path))
         _merge(cfg, data)
+        explicit |= set(_flatten(data))
     for key, value in parse_overrides(overrides):
         tree: dict[str, Any] = {}
         node = tree
@@ -137,7 +147,21 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
         _check_known(tree, defaults, f"--set {key}")
         _check_values(tree, "--set")
         _merge(cfg, tree)
+        explicit.add(key)
+    for follower, leader in FOLLOWS.items():
+        if follower not in explicit:
+            _set(cfg, follower, _get(cfg, leader))
     return cfg
+
+
+def _get(cfg: Mapping[str, Any], key: str) -> Any:
+    section, name = key.split(".")
+    return (cfg.get(section) or {}).get(name)
+
+
+def _set(cfg: dict[str, Any], key: str, value: Any) -> None:
+    section, name = key.split(".")
+    cfg.setdefault(section, {})[name] = copy.deepcopy(value)
 
 
 def section_class(name: str) -> type:

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from pipeline.config import (
-    CONFIG_DIR, DEFAULT_CONFIG, SECTIONS, ConfigError, load_config, parse_overrides, section, section_class,
+    CONFIG_DIR, DEFAULT_CONFIG, FOLLOWS, SECTIONS, ConfigError, load_config, parse_overrides, section, section_class,
 )
 from pipeline.schema import field_types
 
@@ -28,6 +28,22 @@ def test_derived_defaults_reproduce_the_presets_values() -> None:
     assert section(load_config(""), "fine_sdf").geometry_freqs == 6  # 256^3: the old default 6
     assert section(load_config("", "fine_sdf.position_freqs=3"), "fine_sdf").geometry_freqs == 3
     assert section(demo, "coarse_sdf").carving_resolution == 48 and section(load_config(""), "coarse_sdf").carving_resolution == 64
+
+
+def test_fine_batch_follows_the_coarse_batch_unless_set(tmp_path: Path) -> None:
+    """``FOLLOWS``: a budget set once reaches both stages; a value set for the follower itself wins."""
+    defaults = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    for follower, leader in FOLLOWS.items():  # the rule changes nothing where no config sets the leader
+        (fs, fk), (ls, lk) = follower.split("."), leader.split(".")
+        assert defaults[fs][fk] == defaults[ls][lk], follower
+    assert load_config("configs/demo.yaml")["fine_sdf"]["batch_rays"] == 1024  # the preset's coarse 1024
+    assert load_config("configs/demo.yaml", "coarse_sdf.batch_rays=2048")["fine_sdf"]["batch_rays"] == 2048
+    both = load_config("configs/demo.yaml", "coarse_sdf.batch_rays=2048 fine_sdf.batch_rays=512")
+    assert (both["coarse_sdf"]["batch_rays"], both["fine_sdf"]["batch_rays"]) == (2048, 512)
+    own = tmp_path / "own.yaml"
+    own.write_text("fine_sdf:\n  batch_rays: 300\n")
+    assert load_config(["configs/demo.yaml", str(own)])["fine_sdf"]["batch_rays"] == 300
+    assert load_config([str(own), "configs/demo.yaml"])["fine_sdf"]["batch_rays"] == 300  # set is set, in any file
 
 
 def test_exponent_without_dot_is_a_number() -> None:
