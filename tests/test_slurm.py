@@ -4,6 +4,8 @@ The Slurm tests need root (the script installs slurm-wlm + munge with apt-get wh
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import signal
@@ -11,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Iterator
 
 import luigi
 import pytest
@@ -74,17 +77,40 @@ def test_request_round_trip_and_sbatch_command(tmp_path, monkeypatch):
 
 
 # -- on the local Slurm cluster ----------------------------------------------------------------------------------
+@contextlib.contextmanager
+def cluster_lock() -> Iterator[Path]:
+    """The folder of the test sessions' leases on the local cluster, held exclusively (flock) while in use."""
+    leases = SLURM_DIR / "test-sessions"
+    leases.mkdir(parents=True, exist_ok=True)
+    with open(leases / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        for lease in leases.glob("*.pid"):  # sessions that died without their teardown
+            if not Path(f"/proc/{lease.stem}").exists():
+                lease.unlink()
+        yield leases
+
+
 @pytest.fixture(scope="module")
 def slurm(tmp_path_factory):
-    """A one-node Slurm on 127.0.0.1 (started here, stopped at the end unless it was already running); a workdir."""
-    was_running = subprocess.run(["bash", str(SCRIPT), "status"], capture_output=True).returncode == 0
-    subprocess.run(["bash", str(SCRIPT), "start"], check=True, timeout=900)
+    """A one-node Slurm on 127.0.0.1 and a workdir. Test sessions on one machine share the cluster: each holds a
+    lease while it runs, and the last one out stops the cluster if a test session started it (one that was running
+    before any test session is left running)."""
+    with cluster_lock() as leases:
+        running = subprocess.run(["bash", str(SCRIPT), "status"], capture_output=True).returncode == 0
+        owned = leases / "started-by-tests"
+        if not running:
+            subprocess.run(["bash", str(SCRIPT), "start"], check=True, timeout=900)
+            owned.touch()
+        (leases / f"{os.getpid()}.pid").touch()
     patch = pytest.MonkeyPatch()
     patch.setenv("SLURM_CONF", str(SLURM_DIR / "slurm.conf"))
     yield tmp_path_factory.mktemp("slurm")  # one workdir: the Tiny tests share TinySource
     patch.undo()
-    if not was_running:
-        subprocess.run(["bash", str(SCRIPT), "stop"], check=True, timeout=120)
+    with cluster_lock() as leases:
+        (leases / f"{os.getpid()}.pid").unlink(missing_ok=True)
+        if (leases / "started-by-tests").exists() and not any(leases.glob("*.pid")):
+            subprocess.run(["bash", str(SCRIPT), "stop"], check=True, timeout=120)
+            (leases / "started-by-tests").unlink()
 
 
 def luigi_cmd(task: str, workdir: Path, *args: str, workers: int = 1) -> list[str]:
