@@ -150,18 +150,9 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
         explicit.add(key)
     for follower, leader in FOLLOWS.items():
         if follower not in explicit:
-            _set(cfg, follower, _get(cfg, leader))
+            (fs, fk), (ls, lk) = follower.split("."), leader.split(".")
+            cfg[fs] = {**(cfg.get(fs) or {}), fk: copy.deepcopy((cfg.get(ls) or {}).get(lk))}
     return cfg
-
-
-def _get(cfg: Mapping[str, Any], key: str) -> Any:
-    section, name = key.split(".")
-    return (cfg.get(section) or {}).get(name)
-
-
-def _set(cfg: dict[str, Any], key: str, value: Any) -> None:
-    section, name = key.split(".")
-    cfg.setdefault(section, {})[name] = copy.deepcopy(value)
 
 
 def section_class(name: str) -> type:

@@ -28,6 +28,7 @@ from tests.slurm_tasks import FAILURE_MARKER, TinyGpuPower, TinyPower, TinySourc
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "slurm-local.sh"
 SLURM_DIR = Path(os.environ.get("SURFACESPLAT_SLURM_DIR", "/tmp/surfacesplat-slurm"))
+STARTED_BY_TESTS = "started-by-tests"  # marker in the leases folder: a test session started the running cluster
 SLURM = "cluster.backend=slurm cluster.cpus=1 cluster.mem= cluster.time=10 cluster.gpus=0 cluster.poll_seconds=0.3"
 
 
@@ -97,10 +98,9 @@ def slurm(tmp_path_factory):
     before any test session is left running)."""
     with cluster_lock() as leases:
         running = subprocess.run(["bash", str(SCRIPT), "status"], capture_output=True).returncode == 0
-        owned = leases / "started-by-tests"
         if not running:
             subprocess.run(["bash", str(SCRIPT), "start"], check=True, timeout=900)
-            owned.touch()
+            (leases / STARTED_BY_TESTS).touch()
         (leases / f"{os.getpid()}.pid").touch()
     patch = pytest.MonkeyPatch()
     patch.setenv("SLURM_CONF", str(SLURM_DIR / "slurm.conf"))
@@ -108,9 +108,9 @@ def slurm(tmp_path_factory):
     patch.undo()
     with cluster_lock() as leases:
         (leases / f"{os.getpid()}.pid").unlink(missing_ok=True)
-        if (leases / "started-by-tests").exists() and not any(leases.glob("*.pid")):
+        if (leases / STARTED_BY_TESTS).exists() and not any(leases.glob("*.pid")):
             subprocess.run(["bash", str(SCRIPT), "stop"], check=True, timeout=120)
-            (leases / "started-by-tests").unlink()
+            (leases / STARTED_BY_TESTS).unlink()
 
 
 def luigi_cmd(task: str, workdir: Path, *args: str, workers: int = 1) -> list[str]:
