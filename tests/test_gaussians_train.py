@@ -72,6 +72,7 @@ def test_ssim_and_psnr_known_values():
 
 
 def test_training_reduces_loss_and_densifies(scene, tmp_path):
+    torch.manual_seed(0)  # as run_train_gaussians does: densification's split offsets draw from the global generator
     s = Scene.load(scene)
     pts = np.random.default_rng(1).uniform(-0.5, 0.5, (20, 3))
     model = GaussianModel.from_points(pts, np.full((20, 3), 0.5), sh_degree=1)
