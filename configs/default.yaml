@@ -238,7 +238,7 @@ novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stage
   confidence_photo_radius: 1  # best match within this many pixels of the projection (tolerates the renders' ~1 px depth error)
   backend: auto         # rasterizer: auto (gsplat on CUDA if installed, else torch), torch, reference, gsplat
 tsdf:                   # GaussianMesh: TSDF fusion of 3DGS depth, the 3DGS-only baseline mesh (stages/tsdf.py)
-  voxel_length: 0.002   # TSDF voxel edge, relative to the scene bbox diagonal (2DGS DTU: 0.004 at diag ~2)
+  resolution: 256       # cube root of the number of TSDF voxels in the scene bbox (as the SDF grids count); follows fine_sdf.resolution unless a config sets it (pipeline/config.py FOLLOWS): the 3DGS mesh at the SDF methods' grid
   sdf_trunc: 5.0        # truncation distance of the signed distance, in voxels (2DGS: 5)
   depth_trunc: 0.0      # ignore rendered depth beyond this (normalised units); 0 = farthest scene-bbox corner
   alpha_threshold: 0.8  # a pixel's depth is fused only where the rendered opacity exceeds this (drops rims)

@@ -28,8 +28,7 @@ gaussians:              # graphdeco's schedule, as fractions of the run, at 1500
   max_gaussians: 20000  # cap on the model size (CPU budget)
 expand_poses: {}
 novel_views: {}
-tsdf:
-  voxel_length: 0.005   # coarser voxels for 96 px images
+tsdf: {}
 evaluate:
   n_samples: 200000     # enough for the demo object, ~1 s per mesh
 neusg:

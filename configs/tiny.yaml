@@ -43,7 +43,6 @@ expand_poses:
   n_views: 2            # two novel views
 novel_views: {}
 tsdf:
-  voxel_length: 0.01   # coarse voxels for 48 px images
   alpha_threshold: 0.2  # 30 iterations of 3DGS leave the object semi-transparent
 evaluate:
   n_samples: 20000      # seconds, not minutes

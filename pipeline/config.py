@@ -48,6 +48,7 @@ SECTIONS: dict[str, str] = {
 # default.yaml gives the two the same default (tests/test_config.py).
 FOLLOWS: dict[str, str] = {
     "fine_sdf.batch_rays": "coarse_sdf.batch_rays",  # photograph rays a step: the fine stage's as the coarse stage's
+    "tsdf.resolution": "fine_sdf.resolution",  # the 3DGS-only mesh at the SDF methods' grid (a like-for-like baseline)
 }
 
 

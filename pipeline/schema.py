@@ -84,7 +84,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "cluster.gpus": (0, None),
     "threads": (0, None),
 }
-POSITIVE = ("*.lr*", "*.step_ratio", "*.inv_s_*", "demo.focal", "demo.radius", "tsdf.voxel_length", "tsdf.sdf_trunc",
+POSITIVE = ("*.lr*", "*.step_ratio", "*.inv_s_*", "demo.focal", "demo.radius", "tsdf.sdf_trunc",
             "*.position_lr_*", "*.feature_lr", "*.opacity_lr", "*.scaling_lr", "*.rotation_lr", "*.percent_dense",
             "*.gaussian_*_lr*", "fine_sdf.extra_rays", "visual_hull.truncation", "cluster.poll_seconds",
             "evaluate.thresholds_*", "evaluate.roughness_radius_rel")

@@ -37,7 +37,7 @@ _INITIAL_BLOCKS = 4096  # initial hash-map capacity in blocks
 class TSDFConfig:
     """GaussianMesh: TSDF fusion of the depth rendered by the trained Gaussians (2DGS / GOF baseline settings)."""
 
-    voxel_length: float = 0.002  # TSDF voxel edge, relative to the scene bbox diagonal (2DGS DTU: 0.004 at diag ~2)
+    resolution: int = 256  # cube root of the number of TSDF voxels in the scene bbox, as the SDF grids count theirs (the pipeline: fine_sdf.resolution unless set; 2DGS DTU's 0.004 at diag ~2 is about 290)
     sdf_trunc: float = 5.0  # truncation distance of the signed distance, in voxels (2DGS: 5)
     depth_trunc: float = 0.0  # ignore rendered depth beyond this (normalised units); 0 = farthest scene-bbox corner
     alpha_threshold: float = 0.8  # a pixel's depth is fused only where the rendered opacity exceeds this (drops rims)
@@ -90,7 +90,7 @@ class TSDFFusion:
     def __init__(self, cfg: TSDFConfig, bbox: np.ndarray):
         self.cfg = cfg
         self.bbox = np.asarray(bbox, np.float64)
-        self.voxel = float(cfg.voxel_length * np.linalg.norm(self.bbox[1] - self.bbox[0]))
+        self.voxel = float(np.cbrt(np.prod(np.maximum(self.bbox[1] - self.bbox[0], 1e-6))) / cfg.resolution)
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),

@@ -37,6 +37,7 @@ def test_fine_batch_follows_the_coarse_batch_unless_set(tmp_path: Path) -> None:
         (fs, fk), (ls, lk) = follower.split("."), leader.split(".")
         assert defaults[fs][fk] == defaults[ls][lk], follower
     assert load_config("configs/demo.yaml")["fine_sdf"]["batch_rays"] == 1024  # the preset's coarse 1024
+    assert load_config("configs/demo.yaml")["tsdf"]["resolution"] == 96  # the preset's fine grid
     assert load_config("configs/demo.yaml", "coarse_sdf.batch_rays=2048")["fine_sdf"]["batch_rays"] == 2048
     both = load_config("configs/demo.yaml", "coarse_sdf.batch_rays=2048 fine_sdf.batch_rays=512")
     assert (both["coarse_sdf"]["batch_rays"], both["fine_sdf"]["batch_rays"]) == (2048, 512)

@@ -55,8 +55,8 @@ def test_fuse_depth_maps_recovers_sphere():
     views = ring_views(64)
     depths = [raycast_depth(sphere, v) for v in views]
     colors = [np.full((64, 64, 3), 0.5, np.float32) for _ in views]
-    cfg = TSDFConfig(voxel_length=0.005)
-    voxel = cfg.voxel_length * np.linalg.norm(BBOX[1] - BBOX[0])  # 0.0173
+    cfg = TSDFConfig(resolution=116)
+    voxel = 2.0 / cfg.resolution  # 0.0172: the cube's side over the resolution
     mesh = fuse_depth_maps(depths, colors, views, cfg, BBOX)
     radius_error = np.abs(np.linalg.norm(mesh.vertices, axis=1) - 0.6)
     assert radius_error.mean() < 0.25 * voxel and radius_error.max() < 1.5 * voxel
@@ -71,7 +71,7 @@ def test_fuse_depth_maps_crop_and_invalid_pixels():
     depths = [raycast_depth(sphere, v) for v in views]
     colors = [np.ones((48, 48, 3), np.float32) for _ in views]
     box = np.array([[-1.0, -1.0, 0.0], [1.0, 1.0, 1.0]])  # upper half only
-    mesh = fuse_depth_maps(depths, colors, views, TSDFConfig(voxel_length=0.01), box)
+    mesh = fuse_depth_maps(depths, colors, views, TSDFConfig(resolution=53), box)  # voxel 0.03
     assert len(mesh.faces) and mesh.vertices[:, 2].min() >= 0.0 and mesh.vertices[:, 2].max() > 0.55
     empty = fuse_depth_maps([np.zeros_like(d) for d in depths], colors, views, TSDFConfig(), BBOX)
     assert len(empty.faces) == 0
@@ -104,7 +104,7 @@ def test_run_tsdf_mesh_on_gaussians(tmp_path):
     gaussians = write_gaussians(tmp_path / "gaussians.ply", points, scale=0.012)
     out = tmp_path / "out"
     out.mkdir()
-    cfg = TSDFConfig(voxel_length=0.008, backend="torch")
+    cfg = TSDFConfig(resolution=72, backend="torch")  # voxel 0.028
     result = run_tsdf_mesh(gaussians, tmp_path / "scene", cfg, MeshConfig(clean=True), out, device=torch.device("cpu"))
     assert result.n_views == 8  # training views only, never the held-out ones
     raw = trimesh.load(out / "mesh_raw.ply", process=False)
@@ -123,7 +123,7 @@ def test_run_tsdf_mesh_interpolated_views_and_no_cleaning(tmp_path):
     gaussians = write_gaussians(tmp_path / "gaussians.ply", sphere.vertices, scale=0.04)
     out = tmp_path / "out"
     out.mkdir()
-    cfg = TSDFConfig(voxel_length=0.015, n_interpolated=3, backend="torch")
+    cfg = TSDFConfig(resolution=38, n_interpolated=3, backend="torch")  # voxel 0.053
     result = run_tsdf_mesh(gaussians, tmp_path / "scene", cfg, MeshConfig(clean=False), out)
     assert result.n_views == 11 and (out / "interpolated" / "cameras.json").is_file()
     assert result.n_faces == result.n_faces_raw > 0
