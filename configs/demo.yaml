@@ -26,7 +26,8 @@ gaussians:              # graphdeco's schedule, as fractions of the run, at 1500
   iterations: 1500      # instead of 7000: SH +1 every 214 steps, densify 107..750, one opacity reset at 643 (600 steps: 1 cycle / SDF-only 0.989x at 10 views, 1500: 0.977x, README)
   densify_every_frac: 0.0416667  # every 63 steps (the default's 21: the same meshes, 3DGS slower and up to 0.3 dB worse, README)
   max_gaussians: 20000  # cap on the model size (CPU budget)
-expand_poses: {}
+expand_poses:
+  mode: parallax        # not a budget: the spline's poses 10 deg up / down (bench/quality.py, 1 cycle / SDF-only: 5 views 0.895x vs the spline's 0.902x, 10 views 0.952x vs 0.962x, every scene at or below; README); the full-size default keeps the paper's spline (unmeasured here)
 novel_views: {}
 tsdf: {}
 evaluate:
