@@ -26,6 +26,7 @@ from stages.gaussians.novel import render_gaussians, resolve_backend
 from stages.poses import ExpandPosesConfig, read_cameras, run_expand_poses
 from stages.scene.model import Scene, View
 from stages.sdf.config import MeshConfig
+from stages.sdf.grid import GridGeometry
 from stages.sdf.mesh import largest_component
 
 _CPU = o3c.Device("CPU:0")
@@ -90,7 +91,7 @@ class TSDFFusion:
     def __init__(self, cfg: TSDFConfig, bbox: np.ndarray):
         self.cfg = cfg
         self.bbox = np.asarray(bbox, np.float64)
-        self.voxel = float(np.cbrt(np.prod(np.maximum(self.bbox[1] - self.bbox[0], 1e-6))) / cfg.resolution)
+        self.voxel = GridGeometry.from_bbox(self.bbox, cfg.resolution).voxel_size  # the SDF grids' count of voxels
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
