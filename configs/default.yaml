@@ -216,7 +216,7 @@ gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gau
   log_every: 0          # append a row to log.csv every this many steps (0 = auto: ~100 rows per run)
   seed: 0               # random seed
 expand_poses:           # ExpandPoses: new camera poses from the training cameras (stages/poses.py)
-  mode: spline          # spline = between the training cameras, perturb = jittered around them, parallax = spline at other elevations
+  mode: spline          # spline = between the training cameras, perturb = jittered around them, parallax = spline at other elevations (cycle 2 swung the other way from cycle 1)
   n_views: 10           # number of new poses (paper: 10 novel renders per cycle)
   spline_orientation: interpolate  # interpolate = rotation spline, look_at = aim at centre
   closed_max_gap_deg: 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this

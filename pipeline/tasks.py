@@ -204,15 +204,21 @@ class TrainGaussians(CycleStage):
         )
 
 
-class ExpandPoses(SceneStage):
-    """New camera poses between the training cameras (spline) or around them (perturbation) -> cameras.json."""
+class ExpandPoses(CycleStage):
+    """New camera poses between the training cameras (spline), around them (perturbation) or at other elevations
+    (parallax; even cycles the other way) -> cameras.json."""
 
     sections = ("expand_poses",)
+
+    def extra_signature(self) -> dict[str, Any]:
+        from stages.poses import cycle_variant
+
+        return {"cycle_variant": cycle_variant(self.typed("expand_poses"), self.cycle)}  # spline: shared by all cycles
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.poses import run_expand_poses
 
-        return run_expand_poses(self.scene_dir, self.typed("expand_poses"), out_dir, progress)
+        return run_expand_poses(self.scene_dir, self.typed("expand_poses"), out_dir, progress, cycle=self.cycle)
 
 
 class RenderNovelViews(CycleStage):

@@ -7,6 +7,10 @@ jittered with noise relative to their distance from the centre, re-aimed at the 
 ``parallax``: the spline's poses swung about the object centre to other elevations, alternately up and down by
 ``parallax_deg`` (kept within ``max_elevation_deg`` of the horizon), so the renders see the object from directions no
 training view and no spline view has: new parallax, at a bounded distance from what the 3DGS was trained on.
+
+Across SurfaceSplat cycles (``cycle``, 1-based): ``parallax`` swings the poses of even cycles the other way (down where
+cycle 1 went up), so cycle 2 renders directions cycle 1 did not; ``perturb`` draws each cycle's own noise; the
+``spline`` poses (the paper's) are the same in every cycle.
 """
 from __future__ import annotations
 
@@ -197,9 +201,10 @@ def elevation(position: np.ndarray, center: np.ndarray, up: np.ndarray) -> float
 
 
 def parallax_poses(c2ws: np.ndarray, center: np.ndarray, up: np.ndarray, delta_deg: float,
-                   max_deg: float) -> np.ndarray:
+                   max_deg: float, first_up: bool = True) -> np.ndarray:
     """[M, 4, 4] ``c2ws`` rigidly swung about ``center`` to another elevation: +delta for even, -delta for odd
-    indices (the other sign when that would pass ``max_deg``), about the horizontal axis through the centre."""
+    indices (the other way round without ``first_up``; the other sign when that would pass ``max_deg``), about the
+    horizontal axis through the centre."""
     out = []
     for i, c2w in enumerate(c2ws):
         rel = c2w[:3, 3] - center
@@ -208,7 +213,7 @@ def parallax_poses(c2ws: np.ndarray, center: np.ndarray, up: np.ndarray, delta_d
             out.append(c2w.copy())
             continue
         el = elevation(c2w[:3, 3], center, up)
-        delta = delta_deg if i % 2 == 0 else -delta_deg
+        delta = delta_deg if (i % 2 == 0) == first_up else -delta_deg
         if abs(el + delta) > max_deg:
             delta = -delta
         delta = float(np.clip(el + delta, -max_deg, max_deg) - el)
@@ -232,13 +237,26 @@ def perturbed_poses(
     return np.stack(out) if out else np.zeros((0, 4, 4))
 
 
+def cycle_variant(cfg: ExpandPosesConfig, cycle: int) -> int:
+    """What of the SurfaceSplat ``cycle`` (1-based) changes the poses: 0 for ``spline`` (the same poses in every
+    cycle), the parity for ``parallax`` (even cycles swing the other way), ``cycle - 1`` for ``perturb`` (a seed
+    offset). Equal variants give equal poses, so the stage's cache signature carries this, not the cycle."""
+    if cycle < 1:
+        raise InputError("cycle", f"must be >= 1, got {cycle}")
+    if cfg.mode == "parallax":
+        return (cycle - 1) % 2
+    return cycle - 1 if cfg.mode == "perturb" else 0
+
+
 def run_expand_poses(
-    scene_dir: Path, cfg: ExpandPosesConfig, out_dir: Path, progress: ProgressFn = no_progress
+    scene_dir: Path, cfg: ExpandPosesConfig, out_dir: Path, progress: ProgressFn = no_progress, cycle: int = 1
 ) -> ExpandPosesResult:
     """Make ``cfg.n_views`` new poses from the scene's training cameras and write ``cameras.json``.
 
-    Each new camera takes the intrinsics and image size of its nearest training camera.
+    Each new camera takes the intrinsics and image size of its nearest training camera. ``cycle`` is the SurfaceSplat
+    cycle the poses are for (:func:`cycle_variant`).
     """
+    variant = cycle_variant(cfg, cycle)
     scene = Scene.load(Path(scene_dir))
     train = scene.train_views
     if not train:
@@ -262,9 +280,10 @@ def run_expand_poses(
         if cfg.spline_orientation == "look_at":
             new = np.stack([look_at(p[:3, 3], center, up) for p in new]) if len(new) else new
         if mode == "parallax":
-            new = parallax_poses(new, center, up, cfg.parallax_deg, cfg.max_elevation_deg)
+            new = parallax_poses(new, center, up, cfg.parallax_deg, cfg.max_elevation_deg, first_up=variant == 0)
     else:
-        new = perturbed_poses(c2ws, center, up, cfg.n_views, cfg.perturb_sigma, np.random.default_rng(cfg.seed))
+        rng = np.random.default_rng(cfg.seed + variant)
+        new = perturbed_poses(c2ws, center, up, cfg.n_views, cfg.perturb_sigma, rng)
     progress(0.5, f"expand poses: {len(new)} {mode} poses")
 
     views, nearest_d = [], []

@@ -5,9 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stages.common import InputError
 from stages.poses import (
     ExpandPosesConfig,
     PoseSpline,
+    cycle_variant,
     look_at,
     read_cameras,
     ring_order,
@@ -138,3 +140,45 @@ def test_parallax_swings_the_spline_poses_to_other_elevations(tmp_path):
         assert np.allclose(ray_s, ray_p)  # the centre stays where the spline view had it (K: the nearest camera's)
     _, capped = expand(tmp_path / "c", scene, n_views=6, mode="parallax", parallax_deg=60.0, max_elevation_deg=45.0)
     assert all(abs(elevation(v)) <= 45.0 + 1e-6 for v in capped)
+
+
+def test_parallax_swings_even_cycles_the_other_way(tmp_path):
+    """Cycle 2 renders the parallax poses cycle 1 did not (down where cycle 1 went up); cycle 3 repeats cycle 1; the
+    spline poses are the same in every cycle, the perturbation draws new noise."""
+    scene = ring_scene(tmp_path / "s", [0, 60, 120, 180, 240, 300])
+    cfg = dict(n_views=6, mode="parallax", parallax_deg=20.0)
+
+    def cameras(name: str, cycle: int, **kw) -> list[View]:
+        out = tmp_path / name
+        out.mkdir()
+        run_expand_poses(scene.root, ExpandPosesConfig(**kw), out, cycle=cycle)
+        return read_cameras(out / "cameras.json")
+
+    def elevation(v: View) -> float:
+        return float(np.degrees(np.arcsin(v.center[2] / np.linalg.norm(v.center))))
+
+    spline = cameras("spline", 1, n_views=6)
+    one, two, three = (cameras(f"p{k}", k, **cfg) for k in (1, 2, 3))
+    for i, (s, a, b) in enumerate(zip(spline, one, two)):
+        up_first = 20.0 if i % 2 == 0 else -20.0
+        assert elevation(a) - elevation(s) == pytest.approx(up_first, abs=1e-6)
+        assert elevation(b) - elevation(s) == pytest.approx(-up_first, abs=1e-6)
+    assert all(np.allclose(a.c2w, c.c2w) for a, c in zip(one, three))
+    assert all(np.allclose(a.c2w, c.c2w) for a, c in zip(spline, cameras("spline2", 2, n_views=6)))
+    p1, p2 = cameras("q1", 1, mode="perturb", n_views=4), cameras("q2", 2, mode="perturb", n_views=4)
+    assert not any(np.allclose(a.c2w, b.c2w) for a, b in zip(p1, p2))
+    assert [cycle_variant(ExpandPosesConfig(mode="parallax"), k) for k in (1, 2, 3)] == [0, 1, 0]
+    assert [cycle_variant(ExpandPosesConfig(), k) for k in (1, 2)] == [0, 0]
+    with pytest.raises(InputError):
+        cycle_variant(ExpandPosesConfig(), 0)
+
+
+def test_expand_poses_task_signature_follows_the_cycle_variant(tmp_path):
+    """Cycles whose poses are equal share one ExpandPoses folder (the spline; parallax cycles 1 and 3), others not."""
+    from pipeline.tasks import ExpandPoses
+
+    def sig(cycle: int, mode: str) -> str:
+        return ExpandPoses(scene="demo", workdir=str(tmp_path), set=f"expand_poses.mode={mode}", cycle=cycle).signature
+
+    assert sig(1, "spline") == sig(2, "spline")
+    assert sig(1, "parallax") != sig(2, "parallax") and sig(1, "parallax") == sig(3, "parallax")
