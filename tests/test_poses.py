@@ -35,6 +35,11 @@ def ring_scene(root: Path, azimuths_deg, duplicate_first: bool = False) -> Scene
     return scene
 
 
+def elevation(v: View) -> float:
+    """Elevation (degrees) of a camera above the ring scenes' horizontal plane through the origin."""
+    return float(np.degrees(np.arcsin(v.center[2] / np.linalg.norm(v.center))))
+
+
 def expand(tmp_path: Path, scene: Scene, **kw):
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
@@ -127,9 +132,6 @@ def test_parallax_swings_the_spline_poses_to_other_elevations(tmp_path):
     res, parallax = expand(tmp_path / "b", scene, n_views=6, mode="parallax", parallax_deg=20.0)
     assert res.mode == "parallax" and len(parallax) == 6
 
-    def elevation(v: View) -> float:
-        return float(np.degrees(np.arcsin(v.center[2] / np.linalg.norm(v.center))))
-
     for i, (s, p) in enumerate(zip(spline, parallax)):
         assert np.linalg.norm(p.center) == pytest.approx(np.linalg.norm(s.center))
         assert np.arctan2(p.center[1], p.center[0]) == pytest.approx(np.arctan2(s.center[1], s.center[0]))
@@ -153,9 +155,6 @@ def test_parallax_swings_even_cycles_the_other_way(tmp_path):
         out.mkdir()
         run_expand_poses(scene.root, ExpandPosesConfig(**kw), out, cycle=cycle)
         return read_cameras(out / "cameras.json")
-
-    def elevation(v: View) -> float:
-        return float(np.degrees(np.arcsin(v.center[2] / np.linalg.norm(v.center))))
 
     spline = cameras("spline", 1, n_views=6)
     one, two, three = (cameras(f"p{k}", k, **cfg) for k in (1, 2, 3))
