@@ -171,6 +171,10 @@ fine_sdf:               # FineSDF: upsampled SDF grid, dual colour network, extr
   render_chunk: 4096     # rays per chunk when rendering full images
   render_supersample: 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
   seed: 0                # random seed (ray batches, jitter, network init)
+  point_weight: 0.0      # weight of |f(p)| at the anchor points through the fine stage too (Geo-NeuS; configs/dtu.yaml); > 0 runs the `anchor_points` stage
+  free_space_weight: 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments (> 0 runs it too)
+  anchor_points: sparse  # anchor points: sparse (SfM points, SparsePoints) | stereo (plane-sweep MVS, StereoPoints)
+  anchor_batch: 8192     # anchor points and observations drawn per step
   resolution_start: 160  # grid resolution at iteration 0 (the initial SDF is resampled to it)
   resolution: 256        # final grid resolution after progressive upsampling
   upsample_at_frac: [0.75]  # fractions of the run at which the grid is upsampled (geometric steps to `resolution`; 20k: 15000)

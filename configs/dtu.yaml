@@ -18,6 +18,11 @@ coarse_sdf:             # sparse views (bench/results/dtu_coarse.md): colour can
   point_weight: 0.1     # pin the surface to matched points (Geo-NeuS): the paper's normal priors are not shipped
   free_space_weight: 0.1  # ... and keep the camera-to-point segments empty (1.0 tunnels through the walls)
   anchor_points: stereo # the plane-sweep points (~190k on scan24) rather than the ~300 SfM points
+fine_sdf:               # the anchor and the flat prior kept through the fine stage (5 views, dtu_cpu budgets: held-out 20.70 dB without, the facades blobs again)
+  point_weight: 0.1     # the coarse stage's anchor ... (21.08 dB, the window rows back on the facades)
+  free_space_weight: 0.1  # ... with its free space
+  anchor_points: stereo # ... on the same plane-sweep points
+  tv_sdf_weight: 3.0    # and its TV, flat where nothing is matched (21.16 dB; smooth_render on top: 21.19)
 sparse:
   max_image_size: 800   # SIFT at half resolution: the epipolar matcher costs ~8 s per pair at full size on CPU
 evaluate:

@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import StageTask
-from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians, joint_sdf
+from pipeline.tasks import CoarseSDF, SceneStage, TrainGaussians, anchor_upstream, joint_sdf
 from stages.common import ProgressFn
 
 # Ablation rows (label, method, cycle, extra overrides): the paper's guidance ablation and SurfaceSplat + NeuSG.
@@ -30,6 +30,7 @@ class NeuSG(SceneStage):
             **super().upstream(),
             "init": self.clone(CoarseSDF),
             "gaussians": self.variant(TrainGaussians, "sample_points.init=colmap"),
+            **anchor_upstream(self, "fine_sdf"),
         }
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:

@@ -7,7 +7,7 @@ mesh(1) is the cleaned coarse-SDF mesh and mesh(k+1) is FineSDF(k)'s mesh; FineS
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import luigi
 
@@ -122,21 +122,31 @@ class CoarseSDF(SceneStage):
         coarse = self.cfg.get("coarse_sdf") or {}  # raw values: scheduling never imports the stage's modules
         if coarse.get("init", "auto") in ("auto", "visual_hull"):
             up["hull"] = self.clone(VisualHull)
-        if float(coarse.get("point_weight", 0.0)) > 0 or float(coarse.get("free_space_weight", 0.0)) > 0:
-            stereo = coarse.get("anchor_points", "sparse") == "stereo"
-            up["anchor"] = self.clone(StereoPoints if stereo else SparsePoints)  # the anchor's points, observations
-        return up
+        return {**up, **anchor_upstream(self, "coarse_sdf")}
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         from stages.sdf.coarse import run_coarse_sdf
 
-        up = self.upstream()
-        points = self.inp("anchor") / "points3D.ply" if "anchor" in up else None
-        hull = self.inp("hull") / "sdf.h5" if "hull" in up else None
+        hull = self.inp("hull") / "sdf.h5" if "hull" in self.upstream() else None
         return run_coarse_sdf(
-            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device, anchor_points=points,
-            init_sdf=hull,
-        )
+            self.scene_dir, self.typed("coarse_sdf"), out_dir, progress, device=self.device,
+            anchor_points=anchor_file(self), init_sdf=hull,
+        )  # fmt: skip
+
+
+def anchor_upstream(task: StageTask, section: str) -> dict[str, StageTask]:
+    """``{"anchor": SparsePoints or StereoPoints}`` (the Geo-NeuS anchor's points and observations) when the point or
+    free-space weight of the SDF section ``section`` is > 0, else ``{}``."""
+    values = task.cfg.get(section) or {}  # raw values: scheduling never imports the stage's modules
+    if float(values.get("point_weight", 0.0)) <= 0 and float(values.get("free_space_weight", 0.0)) <= 0:
+        return {}
+    stereo = values.get("anchor_points", "sparse") == "stereo"
+    return {"anchor": task.clone(StereoPoints if stereo else SparsePoints)}
+
+
+def anchor_file(task: StageTask) -> Optional[Path]:
+    """The anchor's ``points3D.ply`` when ``task`` has an anchor upstream (:func:`anchor_upstream`), else None."""
+    return task.inp("anchor") / "points3D.ply" if "anchor" in task.upstream() else None
 
 
 class ExtractMesh(StageTask):
@@ -273,7 +283,7 @@ class FineSDF(CycleStage):
             up["novel"] = self.clone(RenderNovelViews)
         if self.joint:
             up["gaussians"] = self.clone(TrainGaussians)
-        return up
+        return {**up, **anchor_upstream(self, "fine_sdf")}
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
         extra = [self.inp("novel")] if self.novel_views else []
@@ -290,6 +300,7 @@ class FineSDF(CycleStage):
             extra_scene_dirs=extra,
             progress=progress,
             device=self.device,
+            anchor_points=anchor_file(self),
         )
 
 
@@ -309,6 +320,7 @@ def joint_sdf(task: StageTask, init: Path, gaussians: Path, out_dir: Path, progr
         extra_scene_dirs=extra,
         progress=progress,
         device=task.device,
+        anchor_points=anchor_file(task),
     )
 
 

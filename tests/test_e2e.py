@@ -217,6 +217,21 @@ def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> 
     assert len({plain.signature, anchored.signature, stereo.signature}) == 3
 
 
+def test_fine_sdf_and_neusg_read_the_anchor_only_with_a_fine_anchor_weight(tmp_path: Path) -> None:
+    import pipeline
+
+    def make(cls, sets: str = ""):
+        return cls(scene="demo", config="configs/tiny.yaml", set=sets, workdir=str(tmp_path))
+
+    plain = make(pipeline.FineSDF)
+    anchored = make(pipeline.FineSDF, "fine_sdf.free_space_weight=0.1 fine_sdf.anchor_points=stereo")
+    assert "anchor" not in plain.upstream() and "anchor" not in make(pipeline.NeuSG).upstream()
+    assert isinstance(anchored.upstream()["anchor"], pipeline.StereoPoints)
+    assert isinstance(make(pipeline.NeuSG, "fine_sdf.point_weight=0.1").upstream()["anchor"], pipeline.SparsePoints)
+    assert "anchor" not in make(pipeline.CoarseSDF, "fine_sdf.point_weight=0.1").upstream()  # each stage its own
+    assert plain.signature != anchored.signature
+
+
 def test_sample_points_needs_the_mesh_and_the_sparse_points_its_init_names(tmp_path: Path) -> None:
     import pipeline
 

@@ -387,6 +387,45 @@ def test_coarse_run_with_the_anchor(scene_dir, tmp_path):
     assert vol.config["point_weight"] == 0.5 and float(f.abs().mean()) < 0.5 * vol.geom.voxel_size
 
 
+def test_fine_run_keeps_the_anchor(scene_dir, tmp_path):
+    """The coarse stage's anchor through the fine stage: from a sphere 0.05 too large, the anchored fine SDF ends
+    nearer the anchor points (on the true sphere) than the same run without them."""
+    points = _points_on_sphere(300, RADIUS).numpy() + CENTRE
+    ply = tmp_path / "points3D.ply"
+    ply.write_bytes(trimesh.exchange.ply.export_ply(trimesh.PointCloud(points), encoding="binary"))
+    geom = GridGeometry.from_bbox(np.stack([CENTRE - 0.8, CENTRE + 0.8]), 20)
+    init = tmp_path / "init.h5"
+    write_sdf_h5(init, SDFVolume(geom, sphere_sdf(geom, CENTRE, RADIUS + 0.05).numpy()), "coarse", {})
+    cfg = FineSDFConfig(**SMALL, iterations=40, resolution_start=20, resolution=20, upsample_at_frac=(),
+                        inv_s_start=60.0, inv_s_end=120.0, render_test=False)  # fmt: skip
+    anchored = dataclasses.replace(cfg, point_weight=0.5)
+    with pytest.raises(ValueError, match="fine_sdf.point_weight .* need the anchor points"):
+        run_fine_sdf(scene_dir, init, anchored, MeshConfig(resolution=24), tmp_path)
+    error = {}
+    for name, c, ply_or_none in (("plain", cfg, None), ("anchored", anchored, ply)):
+        out = tmp_path / name
+        out.mkdir()
+        run_fine_sdf(scene_dir, init, c, MeshConfig(resolution=24), out, anchor_points=ply_or_none)
+        f = grid_sdf_values(load_model(out / "sdf.h5", out / "color.pt"), torch.as_tensor(points, dtype=torch.float32))
+        error[name] = float(f.abs().mean())
+    assert error["anchored"] < 0.5 * error["plain"], error
+
+
+def test_chained_sdf_gradients_add_every_term():
+    from stages.sdf.train import chain_gradients
+
+    def term(value: float):
+        def add(model, it, rows, grad):
+            return torch.cat([rows, torch.tensor([7])]), torch.cat([grad, torch.tensor([[value]])])
+        return add
+
+    assert chain_gradients(None, None) is None
+    single = term(1.0)
+    assert chain_gradients(None, single) is single
+    rows, grad = chain_gradients(term(1.0), None, term(2.0))(None, 0, torch.tensor([3]), torch.tensor([[0.5]]))
+    assert rows.tolist() == [3, 7, 7] and grad[:, 0].tolist() == [0.5, 1.0, 2.0]
+
+
 def test_normal_loss_changes_the_sdf_step_when_priors_exist(scene_dir):
     from stages.sdf.coarse import initial_model
     from stages.sdf.rays import PixelPool

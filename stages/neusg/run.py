@@ -25,6 +25,7 @@ from stages.gaussians.ply import read_ply, write_ply
 from stages.gaussians.train import GaussianTrainer
 from stages.neusg.config import NeuSGConfig
 from stages.neusg.guidance import Guidance
+from stages.sdf.anchor import anchor_for
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.config import FineSDFConfig, MeshConfig
 from stages.sdf.fine import continued_config, initial_model, load_extra_views, resolution_schedule, training_pool
@@ -32,7 +33,7 @@ from stages.sdf.grid import GridGeometry
 from stages.sdf.io import read_sdf_h5
 from stages.sdf.mesh import run_extract_mesh
 from stages.sdf.train import CHECKPOINT as SDF_CHECKPOINT
-from stages.sdf.train import Trainer
+from stages.sdf.train import Trainer, chain_gradients
 
 CHECKPOINT = "neusg_checkpoint.pt"  # Gaussian state, phases done and log rows (the SDF trainer keeps its own)
 LOG_FIELDS = [
@@ -232,6 +233,7 @@ def run_joint_sdf(
     extra_scene_dirs: Sequence[Path] = (),
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
+    anchor_points: Optional[Path] = None,
 ) -> NeuSGResult:
     """Jointly optimise an SDF and 3D Gaussians with NeuSG's guidance losses, then extract the mesh.
 
@@ -250,6 +252,8 @@ def run_joint_sdf(
             the Gaussians train on the original training views only.
         progress: progress callback.
         device: torch device (default CPU).
+        anchor_points: the anchor's ``points3D.ply`` when ``sdf_cfg.point_weight`` / ``free_space_weight`` > 0
+            (added to the guidance's SDF gradient, as in FineSDF).
 
     Returns:
         The run's key figures.
@@ -267,8 +271,9 @@ def run_joint_sdf(
     guidance = Guidance(cfg, lambda: gs.model, lambda: model, device)
     gs = GaussianTrainer(read_ply(gaussians), scene.train_views, scene.background_rgb, gcfg, device,
                          regularizer=guidance.gaussian_loss)  # fmt: skip
+    anchor = anchor_for(sdf_cfg, anchor_points, model, device, "fine_sdf")
     trainer = Trainer(model, pool, sdf_cfg, scene.background_rgb, geo_rgb_weight=sdf_cfg.geo_rgb_weight,
-                      sdf_gradient=guidance.sdf_gradient)  # fmt: skip
+                      sdf_gradient=chain_gradients(guidance.sdf_gradient, anchor))  # fmt: skip
     joint = JointRun(trainer, gs, guidance, phases, phase_steps, out_dir, resolution_schedule(sdf_cfg))
     joint.resume()
     logger.info("NeuSG: %d SDF steps, %d Gaussian phases of %d steps, %d Gaussians", sdf_cfg.iterations, len(phases),

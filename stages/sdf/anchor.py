@@ -13,13 +13,15 @@ are where the views pin it down. A point set larger than ``batch`` is sampled af
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Optional, get_args
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from stages import logger
 from stages.common import InputError
+from stages.sdf.config import AnchorPoints, SDFTrainConfig
 from stages.sdf.model import SDFModel
 from stages.sdf.query import grid_sdf, inside_hull, merge_rows
 from stages.sdf.train import SparseGather
@@ -111,3 +113,23 @@ class PointAnchor:
         (self.weight * loss + self.free_weight * free_loss).backward()
         self.last_loss, self.last_free = float(loss.detach()), float(free_loss.detach())
         return merge_rows(torch.cat([rows, gather.sdf_rows]), torch.cat([grad, gather.sdf_leaf.grad]))
+
+
+def anchor_for(
+    cfg: SDFTrainConfig, anchor_points: Optional[Path], model: SDFModel, device: torch.device, section: str
+) -> Optional[PointAnchor]:
+    """The anchor of an SDF stage's settings ``cfg`` (config section ``section``): None when both of its weights are
+    0, else the points of ``anchor_points`` (a ``points3D.ply``, with ``observations.npz`` beside it for the free
+    space)."""
+    if cfg.anchor_points not in get_args(AnchorPoints):
+        raise ValueError(f"{section}.anchor_points must be one of {get_args(AnchorPoints)}, not {cfg.anchor_points!r}")
+    if cfg.point_weight <= 0 and cfg.free_space_weight <= 0:
+        return None
+    if anchor_points is None:
+        raise ValueError(f"{section}.point_weight / free_space_weight > 0 need the anchor points (points3D.ply)")
+    anchor = PointAnchor.from_points(anchor_points, cfg.point_weight, cfg.free_space_weight, device, cfg.seed,
+                                     cfg.anchor_batch)  # fmt: skip
+    logger.info("%s: %s-point anchor, %d of %d points inside the visual hull, weights %g (points) / %g (free space)",
+                section, cfg.anchor_points, anchor.n_inside(model), len(anchor.points), cfg.point_weight,
+                cfg.free_space_weight)  # fmt: skip
+    return anchor

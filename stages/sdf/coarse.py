@@ -11,10 +11,10 @@ import torch
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress
 from stages.scene.model import Scene
-from stages.sdf.anchor import PointAnchor
+from stages.sdf.anchor import anchor_for
 from stages.sdf.bbox import visual_hull
 from stages.sdf.color import ColorModel
-from stages.sdf.config import AnchorPoints, CoarseSDFConfig, SDFInit
+from stages.sdf.config import CoarseSDFConfig, SDFInit
 from stages.sdf.grid import GridGeometry, resample, sphere_sdf
 from stages.sdf.io import read_sdf_h5
 from stages.sdf.model import SDFModel
@@ -158,17 +158,7 @@ def run_coarse_sdf(
     cfg = with_start_sharpness(cfg, init_sdf)
     model, from_masks = initial_model(scene, cfg, device, init_sdf)
     pool = PixelPool(scene.train_views, [1.0] * len(scene.train_views), device, cfg.edge_rays)
-    anchor = None
-    if cfg.anchor_points not in get_args(AnchorPoints):
-        raise ValueError(f"coarse_sdf.anchor_points must be one of {get_args(AnchorPoints)}, not {cfg.anchor_points!r}")
-    if cfg.point_weight > 0 or cfg.free_space_weight > 0:
-        if anchor_points is None:
-            raise ValueError("coarse_sdf.point_weight / free_space_weight > 0 need the anchor points (points3D.ply)")
-        anchor = PointAnchor.from_points(
-            anchor_points, cfg.point_weight, cfg.free_space_weight, device, cfg.seed, cfg.anchor_batch
-        )
-        logger.info("%s-point anchor: %d of %d points inside the visual hull, weight %g", cfg.anchor_points,
-                    anchor.n_inside(model), len(anchor.points), cfg.point_weight)  # fmt: skip
+    anchor = anchor_for(cfg, anchor_points, model, device, "coarse_sdf")
     trainer = Trainer(model, pool, cfg, scene.background_rgb, sdf_gradient=anchor)
     trainer.run(out_dir, progress, "coarse SDF")
     test_psnr = trainer.write_outputs(out_dir, "coarse", scene.test_views)

@@ -62,6 +62,10 @@ class SDFTrainConfig:
     render_chunk: int = 4096  # rays per chunk when rendering full images
     render_supersample: int = 2  # rays per pixel side of the test renders, averaged (the pixel's box filter, as in anti-aliased ground truth)
     seed: int = 0  # random seed (ray batches, jitter, network init)
+    point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
+    free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
+    anchor_points: AnchorPoints = "sparse"  # anchor points: "sparse" (SfM, SparsePoints) or "stereo" (StereoPoints)
+    anchor_batch: int = 8192  # anchor points and observations drawn per step
 
 
 @dataclass
@@ -76,10 +80,6 @@ class CoarseSDFConfig(SDFTrainConfig):
     init_radius: float = 0.75  # initial sphere radius as a fraction of the bbox's smallest half extent
     inv_s_start: Optional[float] = None  # NeuS s at iteration 0; None = by the start: 100 from the visual hull or the truth (near the surface: sharp at once), 5 from a sphere
     inv_s_end: float = 200.0  # s at the last iteration (linear schedule)
-    point_weight: float = 0.0  # weight of |f(p)| at the anchor points (Geo-NeuS); > 0 runs the `anchor_points` stage
-    free_space_weight: float = 0.0  # weight of relu(voxel - f) on the camera-to-anchor-point segments
-    anchor_points: AnchorPoints = "sparse"  # anchor points: "sparse" (SfM, SparsePoints) or "stereo" (StereoPoints)
-    anchor_batch: int = 8192  # anchor points and observations drawn per step
 
     @property
     def carving_resolution(self) -> int:

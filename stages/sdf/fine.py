@@ -12,6 +12,7 @@ import torch
 from stages import logger
 from stages.common import InputError, ProgressFn, no_progress, steps_of
 from stages.scene.model import Scene, View
+from stages.sdf.anchor import anchor_for
 from stages.sdf.coarse import load_train_scene
 from stages.sdf.color import ColorModel
 from stages.sdf.config import FineSDFConfig, MeshConfig, SDFTrainConfig
@@ -161,6 +162,7 @@ def run_fine_sdf(
     extra_scene_dirs: Sequence[Path] = (),
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
+    anchor_points: Optional[Path] = None,
 ) -> FineSDFResult:
     """Refine an SDF on the training views plus extra views, then extract its mesh.
 
@@ -175,6 +177,8 @@ def run_fine_sdf(
             loss weight ``cfg.extra_weight``.
         progress: progress callback.
         device: torch device (default CPU).
+        anchor_points: ``points3D.ply`` of SparsePoints or StereoPoints (needed when ``cfg.point_weight`` or
+            ``cfg.free_space_weight`` is > 0): the coarse stage's anchor, kept through the fine stage.
     """
     device = device or torch.device("cpu")
     out_dir = Path(out_dir)
@@ -183,7 +187,8 @@ def run_fine_sdf(
     cfg = continued_config(cfg, read_sdf_h5(init_sdf))
     model = initial_model(init_sdf, cfg, device)
     pool = training_pool(scene.train_views, extra, cfg, device)
-    trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=cfg.geo_rgb_weight)
+    anchor = anchor_for(cfg, anchor_points, model, device, "fine_sdf")
+    trainer = Trainer(model, pool, cfg, scene.background_rgb, geo_rgb_weight=cfg.geo_rgb_weight, sdf_gradient=anchor)
     bbox = model.geom.bbox
     schedule = resolution_schedule(cfg)
 

@@ -41,6 +41,20 @@ LOG_FIELDS = [
 SDFGradient = Callable[[SDFModel, int, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
+def chain_gradients(*terms: Optional[SDFGradient]) -> Optional[SDFGradient]:
+    """One :data:`SDFGradient` adding each of ``terms`` (None entries skipped) in turn; None when there is none."""
+    active = [t for t in terms if t is not None]
+    if len(active) <= 1:
+        return active[0] if active else None
+
+    def chained(model: SDFModel, it: int, rows: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        for term in active:
+            rows, grad = term(model, it, rows, grad)
+        return rows, grad
+
+    return chained
+
+
 class SparseGather:
     """Training-time gather: leaf tensors holding only the grid rows a batch reads, so gradients and Adam stay sparse."""
 
