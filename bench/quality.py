@@ -13,7 +13,8 @@ distance, one coarse step at a learning rate of 1e-9, so that Adam's first step,
 by about ``lr`` whatever its gradient, leaves the truth where it is; how far training moves the truth, apart from what
 the start gets wrong).
 
-Per row: Chamfer (mean of accuracy and completeness, world units), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
+Per row: Chamfer (mean of accuracy and completeness, world units), the observed Chamfer (the completeness of only
+the ground truth some training view sees: what the photographs can tell), F1 at 0.5 / 1 / 2 % of the ground-truth bbox
 diagonal, normal consistency, roughness (the RMS of the bumps narrower than ~10 % of that diagonal where the truth
 is smooth, world units: ``stages/evaluate/mesh_metrics.roughness``), held-out PSNR of the method's renders, the
 Chamfer ratio to the visual hull, and the wall time of the method's own stages. One picture per scene and view
@@ -51,7 +52,7 @@ METHODS: dict[str, tuple[str, int, str]] = {
     "surfacesplat_2": ("surfacesplat", 2, ""),
     "gaussians_only": ("gaussians_only", 1, "sample_points.init=colmap"),
 }
-COLUMNS = ["chamfer", "vs_hull", "f1_0.5", "f1_1", "f1_2", "nc", "rough", "psnr", "seconds"]
+COLUMNS = ["chamfer", "vs_hull", "chamfer_obs", "f1_0.5", "f1_1", "f1_2", "nc", "rough", "psnr", "seconds"]
 
 
 def scene_args(name: str, views: int) -> tuple[str, list[str]]:
@@ -86,6 +87,8 @@ def metrics_row(task: Any) -> dict[str, Optional[float]]:
         "chamfer": mesh.get("chamfer"),
         "accuracy": mesh.get("accuracy"),
         "completeness": mesh.get("completeness"),
+        "chamfer_obs": mesh.get("chamfer_observed"),
+        "observed": mesh.get("observed_share"),
         "f1_0.5": f1.get(0.005),
         "f1_1": f1.get(0.01),
         "f1_2": f1.get(0.02),
@@ -107,6 +110,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         f"Commit {meta['commit']}, {meta['date']}, config `{meta['config']}` {' '.join(meta['set'])}, "
         f"{meta['machine']}; {meta.get('packages') or 'packages not recorded'}. Chamfer = (accuracy + "
         "completeness) / 2 in world units; `vs_hull` = Chamfer / the visual hull's at the same scene and views; "
+        "chamfer_obs = the same with the completeness of the observed truth only (the GT samples at least one "
+        "training view sees, unoccluded: `stages/evaluate/observed.py`; the share per scene under each table); "
         "F1 at 0.5 / 1 / 2 % of the GT bbox diagonal; nc = normal "
         "consistency; rough = RMS of the bumps narrower than ~10 % of the GT bbox diagonal on the truth's smooth "
         "parts (world units; the mesh's offset from the truth less its mean within 5 % of the diagonal); "
@@ -122,6 +127,9 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             method = r["method"] if r.get("commit") == meta["commit"] else f"{r['method']} ({r.get('commit')})"
             lines.append(f"| {r['scene']} | {method} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |")
         lines.append("")
+        shares = {r["scene"]: r["observed"] for r in sub if r.get("observed") is not None}
+        if shares:
+            lines.append("- share of the truth observed: " + ", ".join(f"{k} {v:.3f}" for k, v in shares.items()))
         for method in METHODS:
             ratios = [r["vs_hull"] for r in sub if r["method"] == method and r.get("vs_hull") is not None]
             if ratios and method != "visual_hull":

@@ -260,6 +260,7 @@ evaluate:               # Evaluate: mesh vs GT mesh (world units of the source) 
   thresholds_abs: []    # extra F-score thresholds in world units (MobileBrick: [0.0025, 0.005] m)
   roughness_radius_rel: 0.05  # roughness (RMS of the bumps where the truth is smooth): bumps narrower than ~2x this fraction of the GT bbox diagonal count
   roughness_points: 20000  # roughness: samples of each surface in its local means (a random subset)
+  observed_views: 1     # observed completeness / Chamfer: a GT sample counts when this many training views see it, unoccluded (DTU's observation masks); 0 = off
   lpips: true           # compute LPIPS when the `lpips` package (and its weights) is available
   lpips_net: alex       # LPIPS backbone: alex | vgg | squeeze
 neusg:                  # NeuSG joint SDF + Gaussian optimisation (stages/neusg/config.py); the SDF side reads fine_sdf

@@ -13,6 +13,7 @@ from stages.common import InputError
 from stages.evaluate import EvaluateConfig, run_evaluate
 from stages.evaluate.image_metrics import psnr, psnr_foreground, ssim
 from stages.evaluate.mesh_metrics import mesh_metrics, point_metrics, roughness, sample_surface
+from stages.evaluate.observed import view_counts
 from stages.scene.model import Scene, View
 
 SPHERE = trimesh.creation.icosphere(subdivisions=5)  # faceting error ~1e-3 of the radius
@@ -239,3 +240,52 @@ def test_run_evaluate_either_part(tmp_path):
     trimesh.Trimesh().export(tmp_path / "empty.ply")
     with pytest.raises(InputError, match="empty mesh"):
         run_evaluate(tmp_path / "scene", EvaluateConfig(), tmp_path / "b", mesh=tmp_path / "empty.ply")
+
+
+def test_a_view_sees_the_near_cap_of_a_sphere_and_nothing_behind_it(tmp_path):
+    """From 3 units away a camera sees the cap of a radius-0.5 sphere nearer than z = -0.5^2 / 3 (0.417 of the
+    area); a small sphere hidden behind the large one is seen by no view, and a second camera opposite adds the
+    far cap."""
+    view = tiny_scene(tmp_path / "scene").train_views[0]  # at z = -3, looking along +z
+    big, hidden = sphere(0.5), sphere(0.1)
+    hidden.apply_translation([0.0, 0.0, 1.0])
+    mesh = trimesh.util.concatenate([big, hidden])
+    points, _ = trimesh.sample.sample_surface(big, 20000, seed=0)
+    counts = view_counts(mesh, points, [view], 1e-3)
+    edge = -0.25 / 3
+    assert set(np.unique(counts)) <= {0, 1} and counts.mean() == pytest.approx(0.5 + edge, abs=0.015)
+    clear = np.abs(points[:, 2] - edge) > 0.02
+    assert np.array_equal(counts[clear], (points[clear, 2] < edge).astype(counts.dtype))
+    assert not view_counts(mesh, trimesh.sample.sample_surface(hidden, 2000, seed=1)[0], [view], 1e-3).any()
+    opposite = View(name="opp", K=view.K, c2w=np.diag([-1.0, 1.0, -1.0, 1.0]) @ np.eye(4), width=32, height=32,
+                    image=view.image)
+    opposite.c2w[2, 3] = 3.0  # at z = +3, looking along -z
+    both = view_counts(big, points, [view, opposite], 1e-3)  # (the small sphere would hide some of the far cap)
+    clear &= np.abs(points[:, 2] + edge) > 0.02
+    assert np.array_equal(both[clear], ((points[clear, 2] < edge) | (points[clear, 2] > -edge)).astype(both.dtype))
+
+
+def test_observed_chamfer_leaves_out_what_no_training_view_sees(tmp_path):
+    """The truth's near cap reconstructed and its far side missing: the Chamfer counts the missing side, the
+    observed Chamfer only the cap the one training view sees."""
+    tiny_scene(tmp_path / "scene")
+    gt = sphere(0.5)
+    cap = gt.submesh([np.flatnonzero(gt.triangles_center[:, 2] < -0.25 / 3 + 0.02)], append=True)
+    cap.export(tmp_path / "cap.ply")
+
+    def evaluate(name: str, **cfg) -> tuple:
+        (tmp_path / name).mkdir()
+        result = run_evaluate(tmp_path / "scene", EvaluateConfig(n_samples=20000, **cfg), tmp_path / name,
+                              mesh=tmp_path / "cap.ply")
+        return result, json.loads((tmp_path / name / "metrics.json").read_text())["mesh"]
+
+    result, mesh = evaluate("one")
+    assert mesh["observed_share"] == pytest.approx(0.417, abs=0.015)
+    assert mesh["completeness_observed"] < 2.0 < 30.0 < mesh["completeness"]  # mm: the cap is the observed truth
+    assert result.chamfer_observed == mesh["chamfer_observed"] == pytest.approx(
+        0.5 * (mesh["accuracy"] + mesh["completeness_observed"]))
+    assert result.chamfer_observed < 0.1 * result.chamfer
+    off, mesh_off = evaluate("off", observed_views=0)
+    assert off.chamfer_observed is None and "observed_share" not in mesh_off and off.chamfer == result.chamfer
+    two, mesh_two = evaluate("two", observed_views=2)  # one training view: nothing is seen twice
+    assert mesh_two["observed_share"] == 0.0 and two.chamfer_observed is None

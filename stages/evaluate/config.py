@@ -18,5 +18,6 @@ class EvaluateConfig:
     thresholds_abs: tuple[float, ...] = ()  # extra F-score thresholds in world units (MobileBrick: 0.0025, 0.005 m)
     roughness_radius_rel: float = 0.05  # roughness: bumps narrower than ~2x this fraction of the GT bbox diagonal count
     roughness_points: int = 20000  # roughness: samples of each surface in its local means (a random subset)
+    observed_views: int = 1  # observed metrics: a GT sample counts when this many training views see it (0 = off)
     lpips: bool = True  # compute LPIPS when the `lpips` package (and its weights) is available
     lpips_net: Literal["alex", "vgg", "squeeze"] = "alex"  # LPIPS backbone: alex | vgg | squeeze

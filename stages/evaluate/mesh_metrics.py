@@ -1,8 +1,9 @@
 """Surface metrics of a mesh against the ground truth: accuracy, completeness, Chamfer, F-score, normal consistency,
-roughness (the voxel-scale bumps on the parts where the ground truth is smooth)."""
+roughness (the voxel-scale bumps on the parts where the ground truth is smooth), and the completeness and Chamfer of
+the part of the truth the training views observe (``stages.evaluate.observed``)."""
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import trimesh
@@ -121,6 +122,7 @@ def point_metrics(
     gt_normals: np.ndarray,
     thresholds: list[float],
     max_dist: float = 0.0,
+    gt_observed: Optional[np.ndarray] = None,
 ) -> dict:
     """Metrics between two sampled surfaces.
 
@@ -129,11 +131,14 @@ def point_metrics(
         gt: [M, 3] samples of the ground-truth surface; ``gt_normals`` [M, 3] their unit normals.
         thresholds: F-score distance thresholds (same units as the points).
         max_dist: outlier cap of the accuracy/completeness means (0 = none).
+        gt_observed: [M] bool, the GT samples the training views observe (None: not evaluated).
 
     Returns:
         accuracy (pred -> gt mean distance), completeness (gt -> pred), chamfer (their mean, DTU), chamfer_sum (their
         sum, MobileBrick), normal_consistency (mean |n_pred . n_gt| of nearest neighbours, both directions averaged),
-        and per threshold precision / recall / f1.
+        per threshold precision / recall / f1; with ``gt_observed`` also observed_share (the share of the GT samples
+        observed), completeness_observed (gt -> pred over those) and chamfer_observed (the mean of accuracy and
+        completeness_observed; None when nothing is observed).
     """
     d_pred, i_pred = nearest(pred, gt)  # [N]
     d_gt, i_gt = nearest(gt, pred)  # [M]
@@ -145,7 +150,7 @@ def point_metrics(
         precision, recall = float((d_pred < t).mean()), float((d_gt < t).mean())
         f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
         fscore.append({"threshold": float(t), "precision": precision, "recall": recall, "f1": f1})
-    return {
+    out = {
         "accuracy": accuracy,
         "completeness": completeness,
         "chamfer": 0.5 * (accuracy + completeness),
@@ -153,6 +158,12 @@ def point_metrics(
         "normal_consistency": float(0.5 * (nc_pred + nc_gt)),
         "fscore": fscore,
     }
+    if gt_observed is not None:
+        seen = capped_mean(d_gt[gt_observed], max_dist) if gt_observed.any() else None
+        out["observed_share"] = float(gt_observed.mean())
+        out["completeness_observed"] = seen
+        out["chamfer_observed"] = None if seen is None else 0.5 * (accuracy + seen)
+    return out
 
 
 def mesh_metrics(
@@ -167,6 +178,7 @@ def mesh_metrics(
     seed: int = 0,
     roughness_radius_rel: float = 0.05,
     roughness_points: int = 20000,
+    gt_observed: Optional[Callable[[np.ndarray, float], np.ndarray]] = None,
 ) -> Optional[dict]:
     """Metrics of a predicted mesh against the ground truth, both given in normalised coordinates.
 
@@ -181,15 +193,20 @@ def mesh_metrics(
         seed: sampling seed.
         roughness_radius_rel: radius of :func:`roughness`'s local means, a fraction of the GT bbox diagonal.
         roughness_points: samples of each surface :func:`roughness` uses.
+        gt_observed: maps the GT samples [M, 3] (normalised coordinates) and a tolerance (a thousandth of their bbox
+            diagonal) to the [M] bool of those the training views observe (None: no observed metrics).
 
     Returns:
-        the metrics of ``point_metrics`` plus ``gt_diagonal``, the relative threshold of each F-score entry,
+        the metrics of ``point_metrics`` (the observed ones with ``gt_observed``) plus ``gt_diagonal``, the relative threshold of each F-score entry,
         ``roughness`` and ``roughness_share`` (:func:`roughness`, world units; the samples within the largest F-score
         threshold of the truth count, or within 2 % of the diagonal without thresholds), or None when the prediction
         has no surface inside the crop box.
     """
     p, pn = sample_surface(pred, n_samples, seed, crop_bounds)
     g, gn = sample_surface(gt, n_samples, seed + 1, crop_bounds)
+    observed = None
+    if gt_observed is not None and len(g):
+        observed = gt_observed(g, 1e-3 * float(np.linalg.norm(g.max(0) - g.min(0))))
     if transform is not None:  # a similarity keeps the samples area-uniform
         (p, pn), (g, gn) = to_world(p, pn, transform), to_world(g, gn, transform)
     if len(p) == 0 or len(g) == 0:
@@ -197,7 +214,7 @@ def mesh_metrics(
     diagonal = float(np.linalg.norm(g.max(0) - g.min(0)))
     thresholds = [r * diagonal for r in thresholds_rel] + list(thresholds_abs)
     relative = list(thresholds_rel) + [None] * len(thresholds_abs)
-    out = point_metrics(p, pn, g, gn, thresholds, max_dist)
+    out = point_metrics(p, pn, g, gn, thresholds, max_dist, observed)
     for entry, rel in zip(out["fscore"], relative):
         entry["relative"] = rel
     out["gt_diagonal"] = diagonal

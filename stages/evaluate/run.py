@@ -4,11 +4,13 @@ Writes ``metrics.json``::
 
     {"scene": ..., "units": "world",
      "mesh": {"accuracy", "completeness", "chamfer", "chamfer_sum", "normal_consistency", "gt_diagonal",
-              "roughness", "roughness_share",
+              "roughness", "roughness_share", "observed_share", "completeness_observed", "chamfer_observed",
               "fscore": [{"threshold", "relative", "precision", "recall", "f1"}, ...]} | null,
      "images": {"mean": {"psnr", "psnr_f", "ssim", "lpips"}, "views": {<name>: {...}, ...}, "missing": [...]} | null}
 
-Mesh distances are in the source world units (``scene.to_world``: DTU millimetres, MobileBrick metres).
+Mesh distances are in the source world units (``scene.to_world``: DTU millimetres, MobileBrick metres). The
+``*_observed`` figures (with ``evaluate.observed_views`` > 0) count only the ground truth the training views see
+(``stages.evaluate.observed``).
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ from stages.common import InputError, ProgressFn, no_progress, track
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.image_metrics import image_metrics, load_render, lpips_metric
 from stages.evaluate.mesh_metrics import mesh_metrics
+from stages.evaluate.observed import view_counts
 from stages.meshfile import load_mesh
 from stages.scene.model import Scene
 
@@ -39,6 +42,7 @@ class EvaluateResult:
     completeness: Optional[float] = None  # mean distance GT -> predicted surface
     normal_consistency: Optional[float] = None  # mean |n_pred . n_gt| of nearest neighbours
     roughness: Optional[float] = None  # RMS of the bumps on the truth's smooth parts (mesh_metrics.roughness)
+    chamfer_observed: Optional[float] = None  # Chamfer with the completeness of the observed truth only
     thresholds: list[float] = field(default_factory=list)  # F-score thresholds (world units)
     f1: list[float] = field(default_factory=list)  # F-score at each threshold
     psnr: Optional[float] = None  # mean over held-out views (dB)
@@ -58,10 +62,15 @@ def evaluate_mesh(scene: Scene, mesh_path: Path, cfg: EvaluateConfig) -> Optiona
     if cfg.crop:
         pad = cfg.crop_padding * (scene.bbox[1] - scene.bbox[0])
         crop = np.stack([scene.bbox[0] - pad, scene.bbox[1] + pad])
+    observed = None
+    if cfg.observed_views > 0 and scene.train_views:
+        def observed(points: np.ndarray, tolerance: float) -> np.ndarray:
+            return view_counts(gt, points, scene.train_views, tolerance) >= cfg.observed_views
+
     out = mesh_metrics(
         pred, gt, cfg.n_samples, cfg.thresholds_rel, cfg.thresholds_abs,
         transform=scene.to_world, crop_bounds=crop, max_dist=cfg.max_dist, seed=cfg.seed,
-        roughness_radius_rel=cfg.roughness_radius_rel, roughness_points=cfg.roughness_points,
+        roughness_radius_rel=cfg.roughness_radius_rel, roughness_points=cfg.roughness_points, gt_observed=observed,
     )
     if out is None:
         raise InputError(mesh_path, "no surface inside the object bounds")
@@ -141,6 +150,7 @@ def run_evaluate(
     if mesh_part is not None:
         for key in ("chamfer", "chamfer_sum", "accuracy", "completeness", "normal_consistency", "roughness"):
             setattr(result, key, mesh_part[key])
+        result.chamfer_observed = mesh_part.get("chamfer_observed")
         result.thresholds = [e["threshold"] for e in mesh_part["fscore"]]
         result.f1 = [e["f1"] for e in mesh_part["fscore"]]
     if images_part is not None:
