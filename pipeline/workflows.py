@@ -93,7 +93,8 @@ class Evaluate(SceneStage):
         return summarize(json.loads((self.folder.root / "metrics.json").read_text()))
 
 
-SUMMARY_KEYS = ["chamfer", "f1", "precision", "recall", "normal_consistency", "psnr", "psnr_f", "ssim"]
+SUMMARY_KEYS = ["chamfer", "chamfer_observed", "f1", "precision", "recall", "normal_consistency", "psnr", "psnr_f",
+                "ssim"]
 
 
 def summarize(metrics: dict[str, Any]) -> dict[str, Any]:
@@ -107,6 +108,7 @@ def summarize(metrics: dict[str, Any]) -> dict[str, Any]:
     images = (metrics.get("images") or {}).get("mean") or {}
     return {
         "chamfer": mesh.get("chamfer"),
+        "chamfer_observed": mesh.get("chamfer_observed"),
         "f1": fscore.get("f1"),
         "precision": fscore.get("precision"),
         "recall": fscore.get("recall"),

@@ -39,12 +39,14 @@ PREVIEW = 240  # width = height of the mesh previews, in pixels
 PREVIEW_AZIMUTHS = (0.0, 90.0, 180.0, 270.0)  # preview viewpoints (degrees from the first training camera)
 PREVIEW_ELEVATION = 25.0  # preview elevation above the horizon, degrees
 METRIC_ORDER = (
-    "chamfer", "chamfer_sum", "accuracy", "completeness", "f1", "precision", "recall", "normal_consistency",
+    "chamfer", "chamfer_observed", "chamfer_sum", "accuracy", "completeness", "completeness_observed", "f1",
+    "precision", "recall", "normal_consistency",
     "psnr", "psnr_f", "ssim", "lpips",
 )  # fmt: skip
-DETAIL_METRICS = ("chamfer_sum", "precision", "recall")  # shown in a second table of the HTML page
-LOWER_IS_BETTER = ("chamfer", "chamfer_sum", "accuracy", "completeness", "lpips")
-NON_METRIC_KEYS = {"scale", "gt_diagonal", "threshold", "relative", "views", "missing", "n_views"}
+DETAIL_METRICS = ("chamfer_sum", "completeness_observed", "precision", "recall")  # shown in a second table of the HTML page
+LOWER_IS_BETTER = ("chamfer", "chamfer_observed", "chamfer_sum", "accuracy", "completeness", "completeness_observed",
+                   "lpips")
+NON_METRIC_KEYS = {"scale", "gt_diagonal", "threshold", "relative", "views", "missing", "n_views", "observed_share"}
 NOT_PLOTTED = ("iter", "step", "epoch", "lr", "second", "time", "elapsed", "n_", "count", "degree", "samples")
 
 

@@ -198,6 +198,7 @@ def test_ablation_table_has_every_row(one_cycle: Path) -> None:
             assert float(rows[label]["psnr"]) > 5, label
         if method != "gaussians":
             assert float(rows[label]["chamfer"]) > 0, label
+            assert 0 < float(rows[label]["chamfer_observed"]) <= 1.5 * float(rows[label]["chamfer"]), label
 
 
 def test_coarse_sdf_needs_anchor_points_only_with_the_anchor(tmp_path: Path) -> None:
