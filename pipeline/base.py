@@ -106,6 +106,11 @@ class StageTask(PipelineTask):
         return {}
 
     @property
+    def code_skip(self) -> tuple[str, ...]:
+        """Project functions the class refers to that this task never calls, left out of its code fingerprint."""
+        return ()
+
+    @property
     def resources(self) -> dict[str, int]:  # type: ignore[override]
         return {"gpu": 1} if self.gpu and self.cluster_backend == "local" and self.device_kind == "cuda" else {}
 
@@ -136,7 +141,7 @@ class StageTask(PipelineTask):
         """
         up = sorted(self.upstream().items())
         parts = {
-            "code": {"version": self.version, "code": code_fingerprint(type(self), StageTask),
+            "code": {"version": self.version, "code": code_fingerprint(type(self), StageTask, self.code_skip),
                      "upstream": {k: t.lineage["code"] for k, t in up}},
             "input": {"extra": self.extra_signature(), "upstream": {k: t.lineage["input"] for k, t in up}},
             "config": {"stage": type(self).__name__, "config": self.section_values(),

@@ -5,7 +5,9 @@ A task's code is the source of its class (and of the classes it inherits from, u
 functions the class refers to by name, and every ``stages`` module these import, followed transitively through the
 imports of those modules (static, from the AST: imports inside functions count). What is hashed is the source as
 the interpreter reads it (:func:`code_text`): comments, docstrings and layout are left out, so editing them re-runs
-nothing. Computed once per process per class.
+nothing. A task whose configuration leaves one of those functions uncalled names it in ``code_skip`` (FineSDF without
+NeuSG's constraints never runs the joint optimisation), so that editing it re-runs only the tasks that call it.
+Computed once per process per class and ``code_skip``.
 """
 from __future__ import annotations
 
@@ -109,9 +111,9 @@ def modules_closure(names: Iterable[str]) -> set[str]:
 
 
 @functools.lru_cache(maxsize=None)
-def _task_code(cls: type, stop: type) -> tuple[tuple[str, ...], frozenset[str]]:
-    """Source texts of ``cls``, its bases below ``stop`` and the project functions they name; the ``stages``
-    modules they run (transitively)."""
+def _task_code(cls: type, stop: type, skip: tuple[str, ...] = ()) -> tuple[tuple[str, ...], frozenset[str]]:
+    """Source texts of ``cls``, its bases below ``stop`` and the project functions they name (but those in
+    ``skip``); the ``stages`` modules they run (transitively)."""
     texts: list[str] = []
     modules: set[str] = set()
     for klass in cls.__mro__:
@@ -122,7 +124,7 @@ def _task_code(cls: type, stop: type) -> tuple[tuple[str, ...], frozenset[str]]:
         modules |= imported_modules(src, klass.__module__)
         module = sys.modules[klass.__module__]
         for name in sorted(set(re.findall(r"\b[A-Za-z_]\w*\b", src))):
-            fn = getattr(module, name, None)
+            fn = None if name in skip else getattr(module, name, None)
             if inspect.isfunction(fn) and fn.__module__.split(".")[0] in PACKAGES:
                 fn_src = textwrap.dedent(inspect.getsource(fn))
                 texts.append(fn_src)
@@ -130,15 +132,16 @@ def _task_code(cls: type, stop: type) -> tuple[tuple[str, ...], frozenset[str]]:
     return tuple(texts), frozenset(modules_closure(modules))
 
 
-def code_modules(cls: type, stop: type) -> list[str]:
+def code_modules(cls: type, stop: type, skip: tuple[str, ...] = ()) -> list[str]:
     """The ``stages`` modules whose source is part of the code fingerprint of task class ``cls`` (sorted)."""
-    return sorted(_task_code(cls, stop)[1])
+    return sorted(_task_code(cls, stop, skip)[1])
 
 
 @functools.lru_cache(maxsize=None)
-def code_fingerprint(cls: type, stop: type) -> str:
-    """Hash of the code run by task class ``cls`` (see the module docstring); ``stop``: the base not included."""
-    texts, modules = _task_code(cls, stop)
+def code_fingerprint(cls: type, stop: type, skip: tuple[str, ...] = ()) -> str:
+    """Hash of the code run by task class ``cls`` (see the module docstring); ``stop``: the base not included;
+    ``skip``: names of project functions the class refers to that the task at hand never calls."""
+    texts, modules = _task_code(cls, stop, skip)
     h = hashlib.sha256()
     for text in texts:
         h.update(code_text(text).encode())

@@ -276,6 +276,10 @@ class FineSDF(CycleStage):
     def sections(self) -> tuple[str, ...]:  # type: ignore[override]
         return ("fine_sdf", "mesh", "neusg") if self.joint else ("fine_sdf", "mesh")
 
+    @property
+    def code_skip(self) -> tuple[str, ...]:
+        return () if self.joint else ("joint_sdf",)  # NeuSG / 3DGS edits re-run only the joint fine stages
+
     def upstream(self) -> dict[str, StageTask]:
         up = super().upstream()
         up["init"] = self.clone(CoarseSDF) if self.cycle == 1 else self.clone(FineSDF, cycle=self.cycle - 1)

@@ -102,8 +102,12 @@ def test_status_states(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: 
     lineage_signature = t.signature
 
     original = pipeline.base.code_fingerprint
+
+    def edited_mesh(cls: type, stop: type, skip: tuple[str, ...] = ()) -> str:
+        return "edited" if cls is ToyMesh else original(cls, stop, skip)
+
     with monkeypatch.context() as m:  # ToyMesh's code edited
-        m.setattr(pipeline.base, "code_fingerprint", lambda cls, stop: "edited" if cls is ToyMesh else original(cls, stop))
+        m.setattr(pipeline.base, "code_fingerprint", edited_mesh)
         edited = fresh(t)
         assert edited.signature != lineage_signature
         assert edited.cache_state() == "stale (code)" and edited.clone(ToyPoints).cache_state() == "done"

@@ -19,13 +19,26 @@ def readers(module: str) -> set[str]:
 
 
 def test_each_stage_module_is_read_by_the_stages_that_run_it():
-    assert readers("stages.sdf.train") == {"CoarseSDF", "FineSDF", "NeuSG"}  # FineSDF: NeuSG constraints too
+    assert readers("stages.sdf.train") == {"CoarseSDF", "FineSDF", "NeuSG"}
     assert readers("stages.visual_hull") == {"VisualHull"}
     assert readers("stages.stereo") == {"StereoPoints"}
     assert "stages.sdf.train" not in fp.code_modules(pipeline.ExtractMesh, StageTask)  # the package's __init__ is not
     assert "stages.gaussians.train" in fp.code_modules(pipeline.TrainGaussians, StageTask)
     assert readers("stages.gaussians.config") >= {"TrainGaussians", "RenderNovelViews"}
     assert not readers("stages.gaussians.config") & {"VisualHull", "CoarseSDF", "ExtractMesh"}  # 3DGS edits: no SDF rerun
+
+
+def test_fine_sdf_reads_the_neusg_code_only_with_the_constraints(tmp_path):
+    def modules(neusg_constraints: bool) -> list[str]:
+        task = pipeline.FineSDF(scene="demo", config="configs/tiny.yaml", workdir=str(tmp_path),
+                                set=f"cycle.neusg_constraints={str(neusg_constraints).lower()}")
+        return fp.code_modules(pipeline.FineSDF, StageTask, task.code_skip)
+
+    plain, joint = modules(False), modules(True)
+    assert "stages.sdf.fine" in plain and not [m for m in plain if m.startswith(("stages.neusg", "stages.gaussians"))]
+    assert {"stages.neusg.run", "stages.gaussians.train", "stages.sdf.fine"} <= set(joint)
+    assert fp.code_fingerprint(pipeline.FineSDF, StageTask, ("joint_sdf",)) != fp.code_fingerprint(
+        pipeline.FineSDF, StageTask)
 
 
 @pytest.fixture
