@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Optional
 
 import yaml
 
-from pipeline.schema import check_tree
+from pipeline.schema import canonical_tree, check_tree
 from stages.common import config_from_dict
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -124,7 +124,8 @@ def parse_overrides(text: str | Iterable[str]) -> list[tuple[str, Any]]:
 
 def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterable[str] = "") -> dict[str, Any]:
     """Merge default.yaml, the given config files (comma-separated string or list) and the overrides; then each
-    ``FOLLOWS`` key that none of them sets takes its leader's value."""
+    ``FOLLOWS`` key that none of them sets takes its leader's value, and every value takes its field's type
+    (``pipeline.schema.canonical_tree``: one setting written two ways has one signature)."""
     defaults = _read_yaml(DEFAULT_CONFIG)
     cfg = copy.deepcopy(defaults)
     explicit: set[str] = set()
@@ -153,7 +154,10 @@ def load_config(config_files: str | Iterable[str] = "", overrides: str | Iterabl
         if follower not in explicit:
             (fs, fk), (ls, lk) = follower.split("."), leader.split(".")
             cfg[fs] = {**(cfg.get(fs) or {}), fk: copy.deepcopy((cfg.get(ls) or {}).get(lk))}
-    return cfg
+    try:
+        return canonical_tree(cfg, SECTIONS)
+    except ValueError as e:  # only default.yaml itself can get here: every file and override is checked above
+        raise ConfigError(f"{DEFAULT_CONFIG}: {e}") from None
 
 
 def section_class(name: str) -> type:

@@ -166,7 +166,8 @@ def _describe(t: Any) -> str:
 
 
 def check_type(key: str, value: Any, t: Any) -> Any:
-    """``value`` converted to type ``t`` (a number string such as YAML's ``1e-3`` to float, a list to a tuple).
+    """``value`` converted to type ``t`` (an integer or a number string such as YAML's ``1e-3`` to float, a list to a
+    tuple).
 
     Raises:
         ValueError: the value does not have the type; the message says what was expected.
@@ -202,6 +203,7 @@ def check_type(key: str, value: Any, t: Any) -> Any:
                 raise bad from None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(f"expected a finite number, got {value!r}")
+        value = float(value)  # 10 and 10.0 (and YAML's 1e1) are one setting
     elif t is str:  # None: an empty `--set key=`; a YAML number is its text (cluster.time: 10)
         if isinstance(value, bool) or not (value is None or isinstance(value, (str, int, float))):
             raise bad
@@ -209,6 +211,27 @@ def check_type(key: str, value: Any, t: Any) -> Any:
         if not isinstance(value, Mapping):
             raise bad
     return value
+
+
+def _plain(value: Any) -> Any:
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
+def canonical_tree(tree: Mapping[str, Any], sections: Mapping[str, str]) -> dict[str, Any]:
+    """A checked config tree with every value in its field's type (floats as floats, lists as lists), so that one
+    setting written two ways (``10`` / ``10.0``, ``1e-3`` / ``0.001``) has one stage signature.
+
+    Raises:
+        ValueError: a value does not have its field's type (``check_tree`` names it first).
+    """
+    out: dict[str, Any] = {}
+    for name, value in tree.items():
+        if name in sections and isinstance(value, Mapping):
+            types = field_types(sections[name])
+            out[name] = {k: _plain(check_type(f"{name}.{k}", v, types.get(k, Any))) for k, v in value.items()}
+        else:
+            out[name] = _plain(check_type(name, value, TOP_LEVEL.get(name, Any)))
+    return out
 
 
 def _matches(key: str, patterns: Any) -> list[str]:

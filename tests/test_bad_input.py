@@ -217,7 +217,7 @@ CONFIG_CASES = [
 
 DTU_CASES = [
     Case("dtu-non-finite-camera", "dtu", ("{src}/cameras_sphere.npz", "non-finite"),
-         lambda s: edit_npz(s / "cameras_sphere.npz", world_mat(3, lambda P: P * np.inf))),
+         lambda s: edit_npz(s / "cameras_sphere.npz", world_mat(3, lambda P: np.full_like(P, np.inf)))),
     Case("dtu-zero-camera", "dtu", ("{src}/cameras_sphere.npz", "view 000001"),
          lambda s: edit_npz(s / "cameras_sphere.npz", world_mat(1, np.zeros_like))),
     Case("dtu-field-of-view", "dtu", ("{src}/cameras_sphere.npz", "field of view", "1..170"),

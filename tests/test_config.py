@@ -54,6 +54,22 @@ def test_exponent_without_dot_is_a_number() -> None:
         load_config("", "coarse_sdf.lr_sdf=fast")
 
 
+def test_one_setting_written_two_ways_has_one_signature(tmp_path: Path) -> None:
+    """A float field's ``10`` and ``10.0``, ``1e-3`` and ``0.001`` are one setting: the same config tree and the
+    same stage signature (so the cache is reused); an integer field keeps its integers."""
+    import pipeline
+
+    ways = [("fine_sdf.inv_s_end=500", "fine_sdf.inv_s_end=500.0"), ("coarse_sdf.lr_sdf=1e-3", "coarse_sdf.lr_sdf=0.001"),
+            ("fine_sdf.upsample_at_frac=[1]", "fine_sdf.upsample_at_frac=[1.0]")]
+    for a, b in ways:
+        assert load_config("configs/tiny.yaml", a) == load_config("configs/tiny.yaml", b), a
+        tasks = [pipeline.FineSDF(scene="demo", config="configs/tiny.yaml", set=s, workdir=str(tmp_path)) for s in (a, b)]
+        assert tasks[0].signature == tasks[1].signature, a
+    cfg = load_config("configs/tiny.yaml", "fine_sdf.inv_s_end=500")
+    assert type(cfg["fine_sdf"]["inv_s_end"]) is float and cfg["fine_sdf"]["upsample_at_frac"] == [0.5]
+    assert type(cfg["fine_sdf"]["iterations"]) is int and yaml.safe_load(yaml.safe_dump(cfg)) == cfg
+
+
 def test_unknown_key_names_closest() -> None:
     with pytest.raises(ConfigError, match="did you mean 'scene.n_train'"):
         load_config("", "scene.n_trian=3")
