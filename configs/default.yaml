@@ -225,7 +225,7 @@ expand_poses:           # ExpandPoses: new camera poses from the training camera
   spline_orientation: interpolate  # interpolate = rotation spline, look_at = aim at centre
   closed_max_gap_deg: 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this
   perturb_sigma: 0.1    # std of the position noise, relative to the camera's distance from the centre
-  parallax_deg: 20.0    # parallax: elevation change of the spline poses about the centre (alternately up, down)
+  parallax_deg: 10.0    # parallax: elevation change of the spline poses about the centre (alternately up, down); 20 loses the cow's 5-view 0.9x (bench/experiments.md, stop 43)
   max_elevation_deg: 80.0  # parallax: no new camera beyond this elevation above / below the horizon
   seed: 0               # random seed of the perturbation
 novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stages/gaussians/config.py)

@@ -27,8 +27,7 @@ gaussians:              # graphdeco's schedule, as fractions of the run, at 1500
   densify_every_frac: 0.0416667  # every 63 steps (the default's 21: the same meshes, 3DGS slower and up to 0.3 dB worse, README)
   max_gaussians: 20000  # cap on the model size (CPU budget)
 expand_poses:
-  mode: parallax        # not a budget: the spline's poses swung up / down (bench/quality.py, 1 cycle / SDF-only: 5 views 0.895x vs the spline's 0.902x, 10 views 0.952x vs 0.962x, every scene at or below; README); the full-size default keeps the paper's spline (unmeasured here)
-  parallax_deg: 10      # half the default swing: at or below the spline on all 10 scene / view pairs, 20 deg loses the cow's 5-view 0.9x (0.923x; bench/experiments.md)
+  mode: parallax        # not a budget: the spline's poses swung up / down (bench/quality.py, 1 cycle / SDF-only: 5 views 0.895x vs the spline's 0.902x, 10 views 0.952x vs 0.962x, every scene at or below, at the default 10 deg swing; README); the full-size default keeps the paper's spline (unmeasured here)
 novel_views: {}
 tsdf: {}
 evaluate:

@@ -40,7 +40,7 @@ class ExpandPosesConfig:
     spline_orientation: SplineOrientation = "interpolate"  # interpolate = rotation spline, look_at = aim at centre
     closed_max_gap_deg: float = 90.0  # the cameras form a closed ring when no azimuth gap between them exceeds this
     perturb_sigma: float = 0.1  # std of the position noise, relative to the camera's distance from the centre
-    parallax_deg: float = 20.0  # parallax: elevation change of the spline poses about the centre (alternately up, down)
+    parallax_deg: float = 10.0  # parallax: elevation change of the spline poses about the centre (alternately up, down)
     max_elevation_deg: float = 80.0  # parallax: no new camera beyond this elevation above / below the horizon
     seed: int = 0  # random seed of the perturbation
 
