@@ -39,3 +39,9 @@ def view_counts(mesh: trimesh.Trimesh, points: np.ndarray, views: Sequence[View]
         first_hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()  # [M], inf: none
         counts += in_image & (first_hit >= distance - tolerance)
     return counts
+
+
+def observed_mask(mesh: trimesh.Trimesh, views: Sequence[View], min_views: int, points: np.ndarray,
+                  tolerance: float) -> np.ndarray:
+    """[M] bool: the ``points`` [M, 3] on ``mesh`` that at least ``min_views`` of ``views`` see (:func:`view_counts`)."""
+    return view_counts(mesh, points, views, tolerance) >= min_views

@@ -14,6 +14,7 @@ Mesh distances are in the source world units (``scene.to_world``: DTU millimetre
 """
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from stages.common import InputError, ProgressFn, no_progress, track
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.image_metrics import image_metrics, load_render, lpips_metric
 from stages.evaluate.mesh_metrics import mesh_metrics
-from stages.evaluate.observed import view_counts
+from stages.evaluate.observed import observed_mask
 from stages.meshfile import load_mesh
 from stages.scene.model import Scene
 
@@ -62,11 +63,9 @@ def evaluate_mesh(scene: Scene, mesh_path: Path, cfg: EvaluateConfig) -> Optiona
     if cfg.crop:
         pad = cfg.crop_padding * (scene.bbox[1] - scene.bbox[0])
         crop = np.stack([scene.bbox[0] - pad, scene.bbox[1] + pad])
-    observed = None
+    observed = None  # GT samples [M, 3], tolerance -> [M] bool
     if cfg.observed_views > 0 and scene.train_views:
-        def observed(points: np.ndarray, tolerance: float) -> np.ndarray:
-            return view_counts(gt, points, scene.train_views, tolerance) >= cfg.observed_views
-
+        observed = functools.partial(observed_mask, gt, scene.train_views, cfg.observed_views)
     out = mesh_metrics(
         pred, gt, cfg.n_samples, cfg.thresholds_rel, cfg.thresholds_abs,
         transform=scene.to_world, crop_bounds=crop, max_dist=cfg.max_dist, seed=cfg.seed,
