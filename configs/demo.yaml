@@ -22,8 +22,8 @@ fine_sdf:
 sample_points:
   init: random          # not a budget: the cycle's 3DGS starts from 10k points in the bbox, not on the coarse mesh, so its renders do not repeat the mesh's errors (bench/quality.py, 1 cycle / SDF-only: 5 views 0.920x vs 0.956x, 10 views 0.968x vs 0.972x, README); the full-size default keeps the paper's mesh start (unmeasured here)
   points_per_view: 1000 # ~10k mesh samples in all instead of ~50k (CPU budget; the Ablation's mesh-start rows)
-gaussians:              # graphdeco's schedule, as fractions of the run, at 1500 steps (<= 4 min on 2 cores)
-  iterations: 1500      # instead of 7000: SH +1 every 214 steps, densify 107..750, one opacity reset at 643 (600 steps: 1 cycle / SDF-only 0.989x at 10 views, 1500: 0.977x, README)
+gaussians:              # graphdeco's schedule, as fractions of the run, at 1500 steps (<= 4 min on 2 cores); SH up to degree 1 at 10 views, 0 at 5 (sh_views_per_coefficient)
+  iterations: 1500      # instead of 7000: SH +1 at 214 steps, densify 107..750, one opacity reset at 643 (600 steps: 1 cycle / SDF-only 0.989x at 10 views, 1500: 0.977x, README)
   densify_every_frac: 0.0416667  # every 63 steps (the default's 21: the same meshes, 3DGS slower and up to 0.3 dB worse, README)
   max_gaussians: 20000  # cap on the model size (CPU budget)
 expand_poses:

@@ -34,6 +34,7 @@ gaussians:
   iterations: 30        # seconds
   sh_degree: 1          # small SH
   sh_increase_every_frac: 0.333333  # SH degree 1 at step 10 (exercises the SH schedule)
+  sh_views_per_coefficient: 1.0  # 6 views support degree 1 at one view a coefficient (the default 2 would cap it at 0)
   densify_from_frac: 0.166667  # densify after step 5 ...
   densify_until_frac: 0.833333  # ... until step 25 ...
   densify_every_frac: 0.166667  # ... every 5 steps (the default fractions would densify every step)

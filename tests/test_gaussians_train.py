@@ -14,7 +14,9 @@ from stages.gaussians.model import GaussianModel
 from stages.gaussians.novel import render_view
 from stages.gaussians.ply import read_ply
 from stages.gaussians.sample import write_point_cloud
-from stages.gaussians.train import GaussianTrainer, make_optimizer, psnr, run_train_gaussians, ssim
+from stages.gaussians.train import (
+    GaussianTrainer, make_optimizer, psnr, run_train_gaussians, ssim, supported_sh_degree,
+)
 from stages.poses import look_at
 from stages.scene.model import Scene, View
 
@@ -52,7 +54,7 @@ def tiny_cfg(**kw) -> GaussiansConfig:
     base = dict(
         iterations=40, sh_degree=1, sh_increase_every_frac=0.5, densify_from_frac=0.125, densify_until_frac=0.75,
         densify_every_frac=0.125, densify_grad_threshold=1e-4, opacity_reset_every_frac=0.0, checkpoint_every=10,
-        log_every=5, backend="reference",
+        log_every=5, backend="reference", sh_views_per_coefficient=0.0,
     )
     return GaussiansConfig(**{**base, **kw})
 
@@ -82,6 +84,28 @@ def test_training_reduces_loss_and_densifies(scene, tmp_path):
     after, _ = trainer.evaluate(s.train_views)
     assert after > before + 3.0, (before, after)
     assert sizes[-1] > 20 and trainer.sh_degree == 1
+
+
+def test_supported_sh_degree_follows_the_view_count():
+    assert [supported_sh_degree(n, 2.0, 3) for n in (1, 5, 7, 8, 17, 18, 31, 32, 100)] == [0, 0, 0, 1, 1, 2, 2, 3, 3]
+    assert supported_sh_degree(100, 2.0, 1) == 1  # never above the stored degree
+    assert supported_sh_degree(3, 0.0, 3) == 3  # 0: no cap
+
+
+def test_few_views_train_only_the_supported_bands(scene, tmp_path):
+    """4 views at 2 views a coefficient support degree 0: the higher bands stay zero, the PLY keeps degree 1."""
+    torch.manual_seed(0)
+    s = Scene.load(scene)
+    model = GaussianModel.from_points(np.random.default_rng(1).uniform(-0.5, 0.5, (20, 3)), np.full((20, 3), 0.5),
+                                      sh_degree=1)  # fmt: skip
+    capped = GaussianTrainer(model, s.train_views, s.background_rgb, tiny_cfg(sh_views_per_coefficient=2.0),
+                             torch.device("cpu"))  # fmt: skip
+    before = model.params["sh0"].detach().clone()
+    for _ in range(40):
+        capped.step()
+    assert capped.sh_degree == 0 and capped.model.max_sh_degree == 1
+    assert not torch.equal(capped.model.params["sh0"][: len(before)], before)  # the DC colour trains ...
+    assert torch.count_nonzero(capped.model.params["shN"]) == 0  # ... the view-dependent bands do not
 
 
 def test_trainer_resolves_auto_cadence(scene):

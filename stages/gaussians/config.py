@@ -34,6 +34,7 @@ class GaussiansConfig:
     iterations: int = 7000  # optimisation steps, one training view each
     sh_degree: int = 3  # maximum spherical-harmonics degree
     sh_increase_every_frac: float = 0.142857  # SH degree +1 every this fraction of the run (7k: 1000; 0 = full at once)
+    sh_views_per_coefficient: float = 2.0  # the active SH degree l is capped at (l + 1)^2 <= training views / this: 5 views -> 0, 10 -> 1, 18 -> 2, 32 -> 3 (a few views cannot pin down view dependence; the PLY keeps sh_degree's layout, higher bands zero); 0 = no cap
     init_opacity: float = 0.1  # opacity of freshly initialised Gaussians
     position_lr_init: float = 1.6e-4  # position learning rate at step 0 (times the scene extent)
     position_lr_final: float = 1.6e-6  # position learning rate at the last step (times the scene extent)

@@ -128,6 +128,17 @@ def _image_tensor(view: View, device: torch.device) -> Tensor:
     return torch.from_numpy(img).to(device)  # [H, W, 3]
 
 
+def supported_sh_degree(n_views: int, views_per_coefficient: float, max_degree: int) -> int:
+    """Highest SH degree l <= ``max_degree`` with (l + 1)^2 * ``views_per_coefficient`` <= ``n_views``: each of a
+    channel's coefficients has that many training views (at least degree 0; ``views_per_coefficient`` 0: no cap)."""
+    if views_per_coefficient <= 0:
+        return max_degree
+    degree = 0
+    while degree < max_degree and (degree + 2) ** 2 * views_per_coefficient <= n_views:
+        degree += 1
+    return degree
+
+
 # -- trainer -------------------------------------------------------------------------------------------------------
 class GaussianTrainer:
     """Standard 3DGS optimisation of ``model`` on ``views``.
@@ -169,15 +180,16 @@ class GaussianTrainer:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.order: list[int] = []
         self.step_count = 0  # optimisation steps done
+        self.max_active_degree = supported_sh_degree(len(views), cfg.sh_views_per_coefficient, model.max_sh_degree)
         self.log: list[dict[str, float]] = []
         self._t0 = time.time()
         self._elapsed_before = 0.0
 
     @property
     def sh_degree(self) -> int:
-        """Active SH degree: +1 every ``schedule.sh_increase_every`` steps up to the model's maximum (0: at once)."""
+        """Active SH degree: +1 every ``schedule.sh_increase_every`` steps (0: at once) up to what the views support."""
         every = self.schedule.sh_increase_every
-        return self.model.max_sh_degree if every == 0 else min(self.model.max_sh_degree, self.step_count // every)
+        return self.max_active_degree if every == 0 else min(self.max_active_degree, self.step_count // every)
 
     def _next_view(self) -> int:
         if not self.order:  # a fresh random permutation of the views each epoch, as graphdeco does

@@ -77,8 +77,9 @@ def phase_schedule(cfg: NeuSGConfig, iterations: int) -> tuple[list[int], int]:
 
 
 def gaussian_config(cfg: NeuSGConfig, total_steps: int) -> GaussiansConfig:
-    """The Gaussian trainer's settings for the phases: a trained model goes on at full SH degree, no densification,
-    no opacity reset, NeuSG's learning rates for centres, scales and rotations (graphdeco's for the rest)."""
+    """The Gaussian trainer's settings for the phases: a trained model goes on at the SH degree its views support
+    (``GaussiansConfig.sh_views_per_coefficient``), no densification, no opacity reset, NeuSG's learning rates for
+    centres, scales and rotations (graphdeco's for the rest)."""
     return GaussiansConfig(
         iterations=max(total_steps, 1),
         sh_increase_every_frac=0.0,
