@@ -247,6 +247,18 @@ def test_sample_points_needs_the_mesh_and_the_sparse_points_its_init_names(tmp_p
     assert upstream("random") == {"scene"}  # owes nothing to the SDF: no coarse stage runs for it
 
 
+def test_render_novel_views_reads_the_hull_and_the_mesh_only_when_asked(tmp_path: Path) -> None:
+    import pipeline
+
+    def upstream(sets: str = "") -> set[str]:
+        task = pipeline.RenderNovelViews(scene="demo", config="configs/tiny.yaml", set=sets, workdir=str(tmp_path))
+        return set(task.upstream())
+
+    assert upstream() == {"scene", "gaussians", "poses"}
+    assert upstream("novel_views.clip_to_hull=true") == {"scene", "gaussians", "poses", "hull"}
+    assert upstream("novel_views.confidence_depth=0.05") == {"scene", "gaussians", "poses", "mesh"}
+
+
 def test_coarse_sdf_anchored_to_stereo_points_runs_through_the_cli(tmp_path: Path) -> None:
     overrides = ["--set", "coarse_sdf.point_weight=0.1", "--set", "coarse_sdf.free_space_weight=0.1",
                  "--set", "coarse_sdf.anchor_points=stereo", "--set", "stereo.depth_planes=32"]  # fmt: skip

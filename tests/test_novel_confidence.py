@@ -201,3 +201,42 @@ def test_mask_coverage_writes_the_alpha_as_the_object_coverage(rendered, tmp_pat
         assert np.array_equal(guarded, hard if see_through else soft)
     n_see_through = sum(interior_translucency(a, 0.5, 0.02) > 0.25 for _, a in masks["hard"])
     assert thresholded == {"hard": 0, "soft": 0, "guarded": n_see_through} and n_see_through > 0
+
+
+def test_silhouette_coverage_of_a_sphere_is_its_projected_disc():
+    """The sub-pixel coverage of a sphere sums to the area of its projected disc; pixels on the outline are
+    fractional, the inside 1, the outside 0."""
+    from stages.gaussians.silhouette import silhouette_coverage
+
+    view = camera([0.0, 0.0, 3.0], res=48)
+    cover = silhouette_coverage(raycasting_scene(trimesh.creation.icosphere(subdivisions=5, radius=0.5)), view, 8)
+    radius_px = 48 * 1.2 * 0.5 / np.sqrt(3.0**2 - 0.5**2)  # the tangent cone's radius on the image plane
+    assert cover.sum() == pytest.approx(np.pi * radius_px**2, rel=0.02)
+    assert cover[24, 24] == 1.0 and cover[0, 0] == 0.0 and ((cover > 0) & (cover < 1)).sum() > 2 * np.pi * radius_px
+
+
+def test_clip_to_hull_caps_the_alpha_by_the_hull_coverage(rendered, tmp_path):
+    """With ``clip_to_hull`` the alpha (and so the masks) is at most the hull's coverage: a hull smaller than the
+    object clips it, and every pixel outside the hull is background."""
+    from stages.gaussians.silhouette import silhouette_coverage
+    from stages.scene.model import read_unit_gray
+
+    root, ply = rendered
+    hull = tmp_path / "hull.ply"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.25).export(hull)
+    cams = root / "poses" / "cameras.json"
+    runs = {}
+    for clip in (False, True):
+        out = tmp_path / f"clip{clip}"
+        out.mkdir()
+        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, clip_to_hull=clip)
+        runs[clip] = run_render_novel_views(ply, cams, root / "scene", cfg, out, hull=hull if clip else None)
+    assert runs[True].mean_alpha < 0.9 * runs[False].mean_alpha
+    rc = raycasting_scene(trimesh.load(hull))
+    for v in Scene.load(tmp_path / "clipTrue").views:
+        cover = silhouette_coverage(rc, v)
+        alpha = read_unit_gray(tmp_path / "clipTrue" / "alpha" / f"{v.name}.png", "alpha")
+        assert (alpha <= cover + 1 / 255).all() and (v.load_coverage()[cover == 0] == 0).all()
+    with pytest.raises(InputError, match="clip_to_hull needs the visual hull mesh"):
+        run_render_novel_views(ply, cams, root / "scene", NovelViewsConfig(backend="reference", clip_to_hull=True),
+                               tmp_path / "x")  # fmt: skip
