@@ -205,7 +205,6 @@ gaussians:              # TrainGaussians: standard 3DGS optimisation (stages/gau
   scaling_lr: 5.0e-3    # learning rate of the log scales
   rotation_lr: 1.0e-3   # learning rate of the raw quaternions
   lambda_dssim: 0.2     # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
-  mask_weight: 0.0      # > 0: add this x mean |alpha - coverage| (rendered opacity against the view's mask, where it has one) to every step's loss (0 = graphdeco's loss)
   flatten_weight: 0.0   # > 0: add this x mean of the smallest scales / extent (NeuSG L_scale) to the loss: flat Gaussians
   densify_from_frac: 0.0714286  # densification starts after this fraction of the run (7k: step 500)
   densify_until_frac: 0.5  # ... and stops at this fraction of the run (7k: step 3500)
@@ -234,7 +233,7 @@ novel_views:            # RenderNovelViews: 3DGS renders of the new poses (stage
   alpha_threshold: 0.5  # pixels with rendered alpha above this are object (masks/<name>.png with mask_coverage 0; the confidence terms' object pixels)
   write_masks: true     # also write masks/ (FineSDF can then use the rendered views with a mask loss)
   mask_coverage: 0.02   # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1 (bench/quality.py: 0.02 better in cycles 1 and 2, see the README)
-  clip_to_hull: false   # the alpha (masks, confidence) is at most the visual hull's coverage of the pixel: the 3DGS cannot put object where a training mask says background
+  alpha_floor: 0.7      # with mask_coverage > 0, the coverage is (alpha - this) / (1 - this): at new poses the Gaussians' tails fatten the outline, this much alpha counts as none (bench/quality.py: 5 views 0.847x SDF-only against 0.881x at 0, README); 0 = the alpha itself
   max_translucent: 0.25 # with mask_coverage > 0, a view whose render is see-through inside (more than this share of the pixels over 2 px inside its outline below 1 - mask_coverage) gets alpha > alpha_threshold (5 views: 0.42-0.53 on DTU scan24, <= 0.10 on the synthetic shapes); 1 = never
   # per-pixel confidence (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the terms on
   confidence_alpha: false  # weigh by the alpha's certainty |2 alpha - 1| (half-transparent edges count less)

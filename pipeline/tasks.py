@@ -241,8 +241,6 @@ class RenderNovelViews(CycleStage):
         up = {**super().upstream(), "gaussians": self.clone(TrainGaussians), "poses": self.clone(ExpandPoses)}
         if float((self.cfg.get("novel_views") or {}).get("confidence_depth", 0.0)) > 0:
             up["mesh"] = self.mesh_task()  # the renders' depth is compared with the mesh the cycle started from
-        if (self.cfg.get("novel_views") or {}).get("clip_to_hull", False):
-            up["hull"] = self.clone(VisualHull)  # the renders' alpha is capped by the hull's coverage
         return up
 
     def compute(self, out_dir: Path, progress: ProgressFn) -> Any:
@@ -257,7 +255,6 @@ class RenderNovelViews(CycleStage):
             progress,
             device=self.device,
             mesh=self.inp("mesh") / "mesh.ply" if "mesh" in self.upstream() else None,
-            hull=self.inp("hull") / "mesh.ply" if "hull" in self.upstream() else None,
         )
 
 

@@ -247,7 +247,7 @@ def test_sample_points_needs_the_mesh_and_the_sparse_points_its_init_names(tmp_p
     assert upstream("random") == {"scene"}  # owes nothing to the SDF: no coarse stage runs for it
 
 
-def test_render_novel_views_reads_the_hull_and_the_mesh_only_when_asked(tmp_path: Path) -> None:
+def test_render_novel_views_reads_the_mesh_only_with_the_depth_confidence(tmp_path: Path) -> None:
     import pipeline
 
     def upstream(sets: str = "") -> set[str]:
@@ -255,7 +255,6 @@ def test_render_novel_views_reads_the_hull_and_the_mesh_only_when_asked(tmp_path
         return set(task.upstream())
 
     assert upstream() == {"scene", "gaussians", "poses"}
-    assert upstream("novel_views.clip_to_hull=true") == {"scene", "gaussians", "poses", "hull"}
     assert upstream("novel_views.confidence_depth=0.05") == {"scene", "gaussians", "poses", "mesh"}
 
 

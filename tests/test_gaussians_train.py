@@ -243,37 +243,3 @@ def test_corrupt_checkpoint_is_discarded_and_training_restarts(scene, tmp_path, 
     a, b = read_ply(ref / "gaussians.ply"), read_ply(out / "gaussians.ply")
     for name in a.params:  # trained from scratch: exactly the uninterrupted run
         torch.testing.assert_close(a.params[name], b.params[name], rtol=0, atol=0)
-
-
-def test_mask_weight_adds_the_alpha_error_to_the_loss(tmp_path):
-    """``mask_weight`` adds w * mean |alpha - coverage| on a view with a mask (the first step of two otherwise equal
-    trainers differs by exactly that), and training with it empties the background the photographs' masks show."""
-    root = tmp_path / "scene"
-    make_scene(root, n_train=4, n_test=0)
-    s = Scene.load(root)
-    (root / "masks").mkdir()
-    views = []
-    for v in s.views:
-        mask = np.zeros((v.height, v.width), np.uint8)
-        cv2.imwrite(str(root / "masks" / f"{v.name}.png"), mask)
-        views.append(View(v.name, v.K, v.c2w, v.width, v.height, v.image, mask=root / "masks" / f"{v.name}.png"))
-    pts = np.random.default_rng(2).uniform(-0.5, 0.5, (30, 3))
-    trainers = {}
-    for w in (0.0, 2.0):
-        model = GaussianModel.from_points(pts, np.full((30, 3), 0.5), sh_degree=0, init_opacity=0.5)
-        trainers[w] = GaussianTrainer(model, views, s.background_rgb, tiny_cfg(mask_weight=w, densify_from_frac=0.9),
-                                      torch.device("cpu"))  # fmt: skip
-    first = {w: t.step() for w, t in trainers.items()}
-    with torch.no_grad():
-        fresh = GaussianModel.from_points(pts, np.full((30, 3), 0.5), sh_degree=0, init_opacity=0.5)
-        i = torch.randperm(4, generator=torch.Generator().manual_seed(0)).tolist()[-1]  # the first view drawn
-        alpha = render_view(fresh, views[i], torch.ones(3), 0, "reference").alpha
-        err = (alpha - torch.from_numpy(views[i].load_coverage())).abs().mean().item()
-    assert first[2.0]["loss"] - first[0.0]["loss"] == pytest.approx(2.0 * err, rel=1e-4)
-    for _ in range(60):
-        for t in trainers.values():
-            t.step()
-    with torch.no_grad():
-        alpha = {w: np.mean([render_view(t.model, v, torch.ones(3), 0, "reference").alpha.mean() for v in views])
-                 for w, t in trainers.items()}  # fmt: skip
-    assert alpha[2.0] < 0.5 * alpha[0.0]

@@ -2,7 +2,7 @@
 import numpy as np
 
 from stages.gaussians.config import NovelViewsConfig
-from stages.gaussians.novel import render_gaussians, run_render_novel_views
+from stages.gaussians.novel import coverage, interior_translucency, render_gaussians, run_render_novel_views
 from stages.gaussians.ply import write_ply
 from stages.poses import ExpandPosesConfig, run_expand_poses
 from stages.scene.model import Scene
@@ -31,7 +31,9 @@ def test_novel_views_folder_is_a_prepared_scene(tmp_path):
         img = view.load_rgb()
         assert img.shape == (view.height, view.width, 3)
         assert np.abs(img - r.rgb).max() <= 0.5 / 255 + 1e-6  # 8-bit PNG of the render
-        np.testing.assert_array_equal(view.load_mask(), r.alpha > 0.5)
+        see_through = interior_translucency(r.alpha, 0.5, cfg.mask_coverage) > cfg.max_translucent
+        mask = r.alpha > 0.5 if see_through else coverage(r.alpha, cfg.mask_coverage, cfg.alpha_floor) > 0.5
+        assert np.mean(view.load_mask() != mask) < 0.002  # the same up to the 8-bit rounding of the coverage
         assert (out / "alpha" / f"{view.name}.png").exists()
         valid = r.alpha > 0.5
         assert np.all(r.depth[valid] > 2.0) and np.all(r.depth[valid] < 4.0)  # object around 3 units away

@@ -177,66 +177,35 @@ def test_interior_translucency_tells_a_see_through_render_from_a_soft_outline():
 def test_mask_coverage_writes_the_alpha_as_the_object_coverage(rendered, tmp_path):
     """With ``mask_coverage`` the renders' masks are the alpha (0 / 1 within the margin), so that FineSDF's edge rays
     train their outline pixels; without it alpha > threshold; and a render that is see-through inside
-    (``max_translucent``: the test's few round Gaussians are) gets the thresholded mask even with it."""
+    (``max_translucent``: the test's few round Gaussians are) gets the thresholded mask even with it; ``alpha_floor``
+    counts that much alpha as none and rescales the rest."""
     from stages.gaussians.novel import coverage, interior_translucency
     from stages.scene.model import read_unit_gray
 
     alpha = np.array([0.0, 0.01, 0.3, 0.6, 0.99, 1.0], np.float32)
     assert np.allclose(coverage(alpha, 0.02), [0.0, 0.0, 0.3, 0.6, 1.0, 1.0])
+    assert np.allclose(coverage(alpha, 0.02, 0.5), [0.0, 0.0, 0.0, 0.2, 0.98, 1.0])
     root, ply = rendered
     masks, thresholded = {}, {}
-    for name, margin, limit in (("hard", 0.0, 1.0), ("soft", 0.02, 1.0), ("guarded", 0.02, 0.25)):
+    runs = (("hard", 0.0, 1.0, 0.0), ("soft", 0.02, 1.0, 0.0), ("guarded", 0.02, 0.25, 0.0), ("floored", 0.02, 1.0, 0.5))
+    for name, margin, limit, floor in runs:
         out = tmp_path / name
         out.mkdir()
-        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, mask_coverage=margin, max_translucent=limit)
+        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, mask_coverage=margin, max_translucent=limit,
+                               alpha_floor=floor)  # fmt: skip
         thresholded[name] = run_render_novel_views(ply, root / "poses" / "cameras.json", root / "scene", cfg,
                                                    out).thresholded_masks  # fmt: skip
         views = Scene.load(out).views
         masks[name] = [(v.load_coverage(), read_unit_gray(out / "alpha" / f"{v.name}.png", "alpha")) for v in views]
-    for (hard, a), (soft, _), (guarded, _) in zip(masks["hard"], masks["soft"], masks["guarded"]):
+    for (hard, a), (soft, _), (guarded, _), (floored, _) in zip(*(masks[n] for n, *_ in runs)):
         assert set(np.unique(hard)) <= {0.0, 1.0} and np.array_equal(hard == 1, a > 0.5)
         fractional = (soft > 0) & (soft < 1)
         assert fractional.any() and np.allclose(soft[fractional], a[fractional], atol=1 / 255)
+        remapped = np.clip((a - 0.5) / 0.5, 0, 1)  # a is 8-bit: away from the margin's two steps, within rounding
+        clear = (np.abs(remapped - 0.02) > 2 / 255) & (np.abs(remapped - 0.98) > 2 / 255)
+        assert np.allclose(floored[clear], coverage(a, 0.02, 0.5)[clear], atol=1.5 / 255)
+        assert floored.sum() < soft.sum()
         see_through = interior_translucency(a, 0.5, 0.02) > 0.25
         assert np.array_equal(guarded, hard if see_through else soft)
     n_see_through = sum(interior_translucency(a, 0.5, 0.02) > 0.25 for _, a in masks["hard"])
-    assert thresholded == {"hard": 0, "soft": 0, "guarded": n_see_through} and n_see_through > 0
-
-
-def test_silhouette_coverage_of_a_sphere_is_its_projected_disc():
-    """The sub-pixel coverage of a sphere sums to the area of its projected disc; pixels on the outline are
-    fractional, the inside 1, the outside 0."""
-    from stages.gaussians.silhouette import silhouette_coverage
-
-    view = camera([0.0, 0.0, 3.0], res=48)
-    cover = silhouette_coverage(raycasting_scene(trimesh.creation.icosphere(subdivisions=5, radius=0.5)), view, 8)
-    radius_px = 48 * 1.2 * 0.5 / np.sqrt(3.0**2 - 0.5**2)  # the tangent cone's radius on the image plane
-    assert cover.sum() == pytest.approx(np.pi * radius_px**2, rel=0.02)
-    assert cover[24, 24] == 1.0 and cover[0, 0] == 0.0 and ((cover > 0) & (cover < 1)).sum() > 2 * np.pi * radius_px
-
-
-def test_clip_to_hull_caps_the_alpha_by_the_hull_coverage(rendered, tmp_path):
-    """With ``clip_to_hull`` the alpha (and so the masks) is at most the hull's coverage: a hull smaller than the
-    object clips it, and every pixel outside the hull is background."""
-    from stages.gaussians.silhouette import silhouette_coverage
-    from stages.scene.model import read_unit_gray
-
-    root, ply = rendered
-    hull = tmp_path / "hull.ply"
-    trimesh.creation.icosphere(subdivisions=3, radius=0.25).export(hull)
-    cams = root / "poses" / "cameras.json"
-    runs = {}
-    for clip in (False, True):
-        out = tmp_path / f"clip{clip}"
-        out.mkdir()
-        cfg = NovelViewsConfig(backend="reference", confidence_photo=0.0, clip_to_hull=clip)
-        runs[clip] = run_render_novel_views(ply, cams, root / "scene", cfg, out, hull=hull if clip else None)
-    assert runs[True].mean_alpha < 0.9 * runs[False].mean_alpha
-    rc = raycasting_scene(trimesh.load(hull))
-    for v in Scene.load(tmp_path / "clipTrue").views:
-        cover = silhouette_coverage(rc, v)
-        alpha = read_unit_gray(tmp_path / "clipTrue" / "alpha" / f"{v.name}.png", "alpha")
-        assert (alpha <= cover + 1 / 255).all() and (v.load_coverage()[cover == 0] == 0).all()
-    with pytest.raises(InputError, match="clip_to_hull needs the visual hull mesh"):
-        run_render_novel_views(ply, cams, root / "scene", NovelViewsConfig(backend="reference", clip_to_hull=True),
-                               tmp_path / "x")  # fmt: skip
+    assert thresholded == {"hard": 0, "soft": 0, "guarded": n_see_through, "floored": 0} and n_see_through > 0

@@ -43,7 +43,6 @@ class GaussiansConfig:
     scaling_lr: float = 5e-3  # learning rate of the log scales
     rotation_lr: float = 1e-3  # learning rate of the raw quaternions
     lambda_dssim: float = 0.2  # weight of D-SSIM in (1 - l) * L1 + l * D-SSIM
-    mask_weight: float = 0.0  # > 0: add this x mean |alpha - coverage| (the rendered opacity against the view's mask, where it has one) to every step's loss: no half-transparent fringe where the photo shows background (0 = graphdeco's loss)
     flatten_weight: float = 0.0  # > 0: add this x mean_i min_k s_ik / extent (NeuSG's L_scale in scene units) to every step's loss: flat, surfel-like Gaussians (0 = graphdeco's loss)
     densify_from_frac: float = 0.0714286  # densification starts after this fraction of the run (7k: step 500)
     densify_until_frac: float = 0.5  # ... and stops at this fraction of the run (7k: step 3500)
@@ -90,7 +89,7 @@ class NovelViewsConfig:
     alpha_threshold: float = 0.5  # pixels with rendered alpha above this are object (masks/<name>.png with mask_coverage 0; the confidence terms' object pixels)
     write_masks: bool = True  # also write masks/ (FineSDF can then use the rendered views with a mask loss)
     mask_coverage: float = 0.02  # > 0: masks/ hold the alpha as the object's coverage (FineSDF's edge_rays fit the fractional pixels to it), 0 below this and 1 above 1 - this; 0: alpha > alpha_threshold as 0 / 1 (bench/quality.py: 0.02 better in cycles 1 and 2, see the README)
-    clip_to_hull: bool = False  # the alpha (masks, confidence) is at most the visual hull's coverage of the pixel: the 3DGS cannot put object where a training mask says background
+    alpha_floor: float = 0.7  # with mask_coverage > 0, the coverage is (alpha - this) / (1 - this): at new poses the Gaussians' tails fatten the outline (at the training views their alpha matches the masks), so this much alpha counts as none (bench/quality.py, 5 views, 1 cycle / SDF-only 0.847x against 0.881x at 0, lower on every scene; 0.85 lower still but rougher, 0.95 worse: README); 0 = the alpha itself
     max_translucent: float = 0.25  # with mask_coverage > 0, a view whose render is see-through where it should be solid (more than this share of the pixels over 2 px inside the outline of alpha > alpha_threshold below 1 - mask_coverage) gets alpha > alpha_threshold instead: taken as coverage that alpha asks the fine SDF for holes (5 views: 0.42-0.53 per view on DTU scan24, 0.00-0.10 on the synthetic shapes); 1 = never
     # Per-pixel confidence of the renders (confidence/<name>.png, FineSDF's per-ray loss weight): the product of the
     # terms switched on; all off = every pixel weighs 1 (the paper's plain use of the renders; 5-view bench: the photo

@@ -18,7 +18,6 @@ from stages.gaussians.config import NovelViewsConfig
 from stages.gaussians.model import GaussianModel
 from stages.gaussians.ply import read_ply
 from stages.gaussians.rasterize import RenderOutput, rasterize
-from stages.gaussians.silhouette import silhouette_coverage
 from stages.meshfile import load_mesh, raycasting_scene
 from stages.poses import read_cameras, write_cameras
 from stages.scene.model import Scene, View
@@ -143,9 +142,11 @@ def write_gray(path: Path, values: np.ndarray) -> None:
     write_image(path, (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8))
 
 
-def coverage(alpha: np.ndarray, margin: float) -> np.ndarray:
-    """[H, W] the rendered alpha as object coverage: 0 below ``margin``, 1 above ``1 - margin``, itself between."""
-    return np.where(alpha < margin, 0.0, np.where(alpha > 1 - margin, 1.0, alpha)).astype(np.float32)
+def coverage(alpha: np.ndarray, margin: float, floor: float = 0.0) -> np.ndarray:
+    """[H, W] the rendered alpha as object coverage: a = (alpha - ``floor``) / (1 - ``floor``) clipped to [0, 1],
+    then 0 below ``margin``, 1 above ``1 - margin``, a between."""
+    a = np.clip((alpha - floor) / (1.0 - floor), 0.0, 1.0)
+    return np.where(a < margin, 0.0, np.where(a > 1 - margin, 1.0, a)).astype(np.float32)
 
 
 def interior_translucency(alpha: np.ndarray, threshold: float, margin: float, depth_px: float = 2.5) -> float:
@@ -165,15 +166,13 @@ def run_render_novel_views(
     progress: ProgressFn = no_progress,
     device: Optional[torch.device] = None,
     mesh: Optional[Path] = None,
-    hull: Optional[Path] = None,
 ) -> NovelViewsResult:
     """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
 
     Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, or the alpha as
     coverage with ``mask_coverage`` where the render is solid inside, ``max_translucent``; if enabled),
     ``confidence/<name>.png`` (when a ``cfg.confidence_*`` term is on; ``cfg.confidence_depth`` compares with
-    ``mesh``, the mesh the cycle started from; ``cfg.clip_to_hull`` caps the alpha by the coverage of ``hull``, the
-    visual hull mesh), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
+    ``mesh``, the mesh the cycle started from), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
     copied from the source scene).
     """
     t0 = time.time()
@@ -186,18 +185,13 @@ def run_render_novel_views(
     backend = resolve_backend(cfg.backend, device)
     if cfg.confidence_depth > 0 and mesh is None:
         raise InputError(cameras, "novel_views.confidence_depth > 0 needs the cycle's mesh")
-    if cfg.clip_to_hull and hull is None:
-        raise InputError(cameras, "novel_views.clip_to_hull needs the visual hull mesh")
     rc = raycasting_scene(load_mesh(mesh)) if cfg.confidence_depth > 0 else None
-    hull_rc = raycasting_scene(load_mesh(hull)) if cfg.clip_to_hull else None
     train_images = [v.load_rgb() for v in source.train_views] if cfg.confidence_photo > 0 else None
     centre = source.bbox.mean(0)
     renders = render_gaussians(gaussians, views, source.background_rgb, device=device, backend=backend)
     out_views, alphas, fractions, confidences, n_hard = [], [], [], [], 0
     for r in track(renders, total=len(views), desc="render novel views", progress=progress):
         name = r.view.name
-        if hull_rc is not None:
-            r = replace(r, alpha=np.minimum(r.alpha, silhouette_coverage(hull_rc, r.view)))
         write_rgb(out_dir / "images" / f"{name}.png", r.rgb)
         write_gray(out_dir / "alpha" / f"{name}.png", r.alpha)
         mask_path = None
@@ -208,7 +202,7 @@ def run_render_novel_views(
                 interior_translucency(r.alpha, cfg.alpha_threshold, cfg.mask_coverage) > cfg.max_translucent)
             n_hard += see_through
             soft = cfg.mask_coverage > 0 and not see_through
-            write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage) if soft else mask.astype(np.float32))
+            write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage, cfg.alpha_floor) if soft else mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
             conf = confidence_map(r.view, r.rgb, r.alpha, r.depth, cfg, source.train_views, centre, rc, train_images)

@@ -128,14 +128,6 @@ def _image_tensor(view: View, device: torch.device) -> Tensor:
     return torch.from_numpy(img).to(device)  # [H, W, 3]
 
 
-def _coverage_tensor(view: View, device: torch.device) -> Optional[Tensor]:
-    coverage = view.load_coverage()
-    if coverage is not None and coverage.shape != (view.height, view.width):
-        size = f"{coverage.shape[1]}x{coverage.shape[0]}"
-        raise InputError(view.mask, f"mask is {size}, scene.json says {view.width}x{view.height}")
-    return None if coverage is None else torch.from_numpy(coverage).to(device)  # [H, W]
-
-
 def supported_sh_degree(n_views: int, views_per_coefficient: float, max_degree: int) -> int:
     """Highest SH degree l <= ``max_degree`` with (l + 1)^2 * ``views_per_coefficient`` <= ``n_views``: each of a
     channel's coefficients has that many training views (at least degree 0; ``views_per_coefficient`` 0: no cap)."""
@@ -175,7 +167,6 @@ class GaussianTrainer:
         self.device = device
         self.views = views
         self.images = [_image_tensor(v, device) for v in views]
-        self.masks = [_coverage_tensor(v, device) for v in views] if cfg.mask_weight > 0 else [None] * len(views)
         self.background = torch.as_tensor(np.asarray(background), dtype=torch.float32, device=device)
         self.backend = resolve_backend(cfg.backend, device)
         self.extent = scene_extent(views)
@@ -219,8 +210,6 @@ class GaussianTrainer:
         l1 = (out.rgb - gt).abs().mean()
         s = ssim(out.rgb, gt)
         loss = (1.0 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1.0 - s)
-        if self.masks[i] is not None:
-            loss = loss + cfg.mask_weight * (out.alpha - self.masks[i]).abs().mean()
         reg = self.regularizer(self.model, step) if self.regularizer is not None else None
         if cfg.flatten_weight > 0:
             flat = cfg.flatten_weight * flatness_loss(self.model.scales) / self.extent
