@@ -47,6 +47,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "*.alpha_threshold": (0, 1),
     "novel_views.mask_coverage": (0, 0.5),
     "novel_views.max_translucent": (0, 1),
+    "novel_views.alpha_floor": (0, 0.99),  # the coverage divides by 1 - floor
     "novel_views.confidence_depth": (0, None),  # 0 = off
     "novel_views.confidence_angle_deg": (0, 180),  # 0 = off
     "novel_views.confidence_photo": (0, None),  # 0 = off
@@ -68,6 +69,7 @@ LIMITS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "stereo.slants": (0, None),
     "stereo.best_sources": (0, None),
     "gaussians.sh_degree": (0, 3),
+    "gaussians.sh_views_per_coefficient": (0, None),  # 0 = no cap
     "gaussians.init_opacity": (0, 1),
     "gaussians.lambda_dssim": (0, 1),
     "gaussians.max_gaussians": (0, None),
