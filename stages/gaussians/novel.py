@@ -169,8 +169,9 @@ def run_render_novel_views(
 ) -> NovelViewsResult:
     """Render every camera of ``cameras`` and write the renders as a prepared scene of ``extra`` views.
 
-    Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, or the alpha as
-    coverage with ``mask_coverage`` where the render is solid inside, ``max_translucent``; if enabled),
+    Writes ``images/<name>.png``, ``alpha/<name>.png``, ``masks/<name>.png`` (alpha > threshold, or the alpha above
+    ``alpha_floor`` as coverage with ``mask_coverage`` where the render is solid inside, ``max_translucent``; if
+    enabled),
     ``confidence/<name>.png`` (when a ``cfg.confidence_*`` term is on; ``cfg.confidence_depth`` compares with
     ``mesh``, the mesh the cycle started from), ``cameras.json`` and ``scene.json`` (bbox, to_world and background
     copied from the source scene).
@@ -202,7 +203,8 @@ def run_render_novel_views(
                 interior_translucency(r.alpha, cfg.alpha_threshold, cfg.mask_coverage) > cfg.max_translucent)
             n_hard += see_through
             soft = cfg.mask_coverage > 0 and not see_through
-            write_gray(mask_path, coverage(r.alpha, cfg.mask_coverage, cfg.alpha_floor) if soft else mask.astype(np.float32))
+            write_gray(mask_path,
+                       coverage(r.alpha, cfg.mask_coverage, cfg.alpha_floor) if soft else mask.astype(np.float32))
         conf_path = None
         if enabled(cfg):
             conf = confidence_map(r.view, r.rgb, r.alpha, r.depth, cfg, source.train_views, centre, rc, train_images)
